@@ -37,7 +37,9 @@ class ReplayResult:
 
 
 def replay(uri: str, methods: list[MethodSpec], factory: BackendFactory, *, trials: int, height: int, width: int,
-           profile: dict[str, Any], progress: bool = True, max_frames: int | None = None) -> ReplayResult:
+           profile: dict[str, Any], progress: bool = True, max_frames: int | None = None,
+           trial_ids: list[int] | None = None) -> ReplayResult:
+    """`trial_ids` runs only those trials of range(trials) (a sweep cell is one trial); None runs them all."""
     from tqdm import tqdm
 
     from adapters import open_source
@@ -46,7 +48,7 @@ def replay(uri: str, methods: list[MethodSpec], factory: BackendFactory, *, tria
     panel: dict[str, Any] = {}
     n_frames = 0
     stats: dict[str, list[dict]] = {m.name: [] for m in methods}
-    for trial in range(trials):
+    for trial in (range(trials) if trial_ids is None else trial_ids):
         source = open_source(uri, size=f"{height}x{width}", trial=trial)
         backends = {m.name: factory(m, trial) for m in methods}
         total = len(source) if max_frames is None else min(len(source), max_frames)
