@@ -27,6 +27,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--report", default=None, help="write report.md, results.json, frames.csv and plots here")
     p.add_argument("--json", action="store_true", help="print the results as one JSON object on the last line")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--presets", default=None, help="preset file (proxytta tune --presets FILE): its methods' "
+                   "settings replace the bundle's presets")
     add_engine_arguments(p)
     add_method_arguments(p)
 
@@ -43,7 +45,9 @@ def run(args: argparse.Namespace) -> int:
         raise KitError(f"--trials must be at least 1, got {args.trials}")
     set_threads(args.threads)
     bundle = load_bundle(args.bundle)
-    methods = resolve_methods(bundle, args.methods, args)
+    from edge_runtime.presets import load_presets
+
+    methods = resolve_methods(bundle, args.methods, args, presets=load_presets(args.presets) if args.presets else None)
     m = bundle.manifest
     if args.backend == "onnx":
         factory = engine_factory(bundle, args)

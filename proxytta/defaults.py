@@ -43,11 +43,13 @@ def set_threads(threads: int | None) -> None:
         torch.set_num_threads(threads)
 
 
-def resolve_methods(bundle: Any, names: str, args: argparse.Namespace) -> list:
+def resolve_methods(bundle: Any, names: str, args: argparse.Namespace, presets: dict | None = None) -> list:
+    """`presets` (edge_runtime.presets.load_presets of a --presets FILE) replace the bundle's of the same name."""
     from edge_runtime.methods import get_method, method_table, methods_from_manifest
 
     table = methods_from_manifest(bundle.manifest["presets"]) if bundle.manifest.get("presets") else \
         method_table(bundle.manifest["profile"]["name"])
+    table = {**table, **(presets or {})}
     overrides = dict(lr=args.lr, inner_iter=args.inner_iter, w_z=args.w_z, w_sm=args.w_sm, w_proxy=args.w_proxy)
     return [get_method(n.strip(), table=table).with_overrides(**(overrides if n.strip() != "none" else {}))
             for n in names.split(",") if n.strip()]
