@@ -38,7 +38,11 @@ class ModelConfig:
     adapter: str = "conv"  # "conv" (a single 3×3 conv, the paper's default) or "2layers" (residual)
     proxy_hidden: int = 256
     proxy_out: int = 256
-    tau: float = 0.999  # EMA of the target projector
+    tau: float = 0.999  # EMA of the target projector (the base rate; stage b schedules it towards 1)
+    # image-guided propagation of the decoder's depth (0 = the original EdgeDC, which may ignore its image):
+    # this many CSPN-style steps over 8 neighbours, with affinities predicted from the adapted image feature only
+    propagation: int = 0
+    dilations: tuple[int, ...] = (1, 2, 4)  # neighbour distance per step, cycled
     extra: dict = field(default_factory=dict)
 
     def to_json(self) -> str:
@@ -46,7 +50,11 @@ class ModelConfig:
 
     @classmethod
     def from_json(cls, text: str) -> "ModelConfig":
-        return cls(**json.loads(text))
+        d = json.loads(text)
+        d.pop("arch", None)  # the registry key (export/archs.py), not a constructor argument
+        if "dilations" in d:
+            d["dilations"] = tuple(d["dilations"])
+        return cls(**d)
 
 
 class Encoded(NamedTuple):
@@ -96,6 +104,16 @@ class EdgeDC(nn.Module):
         self.dec2 = conv_bn(32, 16)
         self.up1 = nn.ConvTranspose2d(16, 8, 4, 2, 1)
         self.out = nn.Conv2d(8 + 3, 1, 3, 1, 1)
+        if cfg.propagation > 0:
+            # the guidance head reads the adapted image feature alone, so the image decides how depth flows
+            # between neighbours and m_φ steers it; the decoder cannot route around it (it runs last)
+            # (at 1/4, then a pixel shuffle to full resolution: each 1/4 pixel predicts its 4×4 block's weights,
+            # 6× cheaper than upsampling convolutions at full resolution)
+            self.guide = nn.Sequential(conv_bn(c, c), conv_bn(c, c))
+            self.affinity = nn.Sequential(nn.Conv2d(c, 9 * 16, 1), nn.PixelShuffle(4))
+            nn.init.zeros_(self.affinity[0].weight)  # starts as a uniform 3×3 blend: a stable propagation
+            nn.init.zeros_(self.affinity[0].bias)
+            self.register_buffer("shifts", neighbour_kernels(), persistent=False)
 
     # -- the interface -------------------------------------------------------------------------------------
     def encode(self, rgb: torch.Tensor, sparse: torch.Tensor) -> Encoded:
@@ -127,6 +145,8 @@ class EdgeDC(nn.Module):
         prior = (feats.z_in[:, 2:3] * p.max_depth - p.min_depth) / (p.max_depth - p.min_depth)
         prior = prior.clamp(1e-4, 1 - 1e-4)
         depth = p.min_depth + (p.max_depth - p.min_depth) * torch.sigmoid(torch.logit(prior) + residual)
+        if self.cfg.propagation > 0:
+            depth = self._propagate(depth, self.affinity(self.guide(a)), feats.z_in)
         return depth, f8
 
     def forward(self, rgb: torch.Tensor, sparse: torch.Tensor) -> torch.Tensor:
@@ -139,10 +159,33 @@ class EdgeDC(nn.Module):
         f8 = self.mix8(torch.cat([self.fuse8(f4), feats.d8], 1))
         return f4, f8
 
+    def _propagate(self, depth: torch.Tensor, logits: torch.Tensor, z_in: torch.Tensor) -> torch.Tensor:
+        """CSPN-style: each step every pixel becomes a convex blend of itself and its 8 neighbours at the step's
+        dilation (weights: softmax of the affinity logits, neighbours outside the image get none), then the
+        measured pixels are put back. Shifts are a fixed one-hot convolution, so the ONNX gradient export
+        handles them like any other conv."""
+        p = self.profile
+        valid = z_in[:, 1:2]
+        z = z_in[:, 0:1] * p.max_input_depth
+        w = torch.softmax(logits, 1)  # B×9×H×W: 8 neighbours, then the pixel itself
+        inside = {}
+        for i in range(self.cfg.propagation):
+            dil = self.cfg.dilations[i % len(self.cfg.dilations)]
+            if dil not in inside:  # which neighbours lie inside the image (constant for a given size)
+                wk = w[:, :8] * F.conv2d(torch.ones_like(depth), self.shifts, padding=dil, dilation=dil)
+                wk = torch.cat([wk, w[:, 8:]], 1)
+                inside[dil] = wk / wk.sum(1, keepdim=True)
+            wd = inside[dil]
+            nb = F.conv2d(depth, self.shifts, padding=dil, dilation=dil)
+            depth = (wd[:, :8] * nb).sum(1, keepdim=True) + wd[:, 8:] * depth
+            depth = valid * z + (1 - valid) * depth
+        return depth.clamp(p.min_depth, p.max_depth)
+
     def decoder_modules(self) -> list[nn.Module]:
         """The modules after the adaptation point, in order (their BatchNorms are what ProxyTTA adapts)."""
-        return [self.fuse4, self.fuse8, self.mix8, self.ctx16, self.up8, self.dec8, self.up4, self.dec4,
+        mods = [self.fuse4, self.fuse8, self.mix8, self.ctx16, self.up8, self.dec8, self.up4, self.dec4,
                 self.up2, self.dec2, self.up1, self.out]
+        return mods + ([self.guide, self.affinity] if self.cfg.propagation > 0 else [])
 
     def decoder_batchnorms(self) -> dict[str, nn.BatchNorm2d]:
         names = {id(m): n for n, m in self.named_modules()}
@@ -152,6 +195,14 @@ class EdgeDC(nn.Module):
     def null_image(self, like: torch.Tensor) -> torch.Tensor:
         """The null image I0 of the paper: all zeros (black) in input space."""
         return torch.zeros_like(like)
+
+
+def neighbour_kernels() -> torch.Tensor:
+    """8×1×3×3 one-hot kernels: output channel k holds the k-th neighbour of each pixel (zero outside)."""
+    k = torch.zeros(8, 1, 3, 3)
+    for i, (dy, dx) in enumerate((dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if (dy, dx) != (0, 0)):
+        k[i, 0, 1 + dy, 1 + dx] = 1.0
+    return k
 
 
 def densify(z: torch.Tensor, valid: torch.Tensor, grow_steps: int = 8, levels: int = 5) -> torch.Tensor:
