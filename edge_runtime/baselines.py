@@ -1,7 +1,14 @@
 """Completion baselines that need no learning, to show what the network adds over its sparse input."""
 from __future__ import annotations
 
+import time
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
 import numpy as np
+
+if TYPE_CHECKING:
+    from .engine import FrameResult
 
 
 def nearest_fill(sparse: np.ndarray) -> np.ndarray:
@@ -36,3 +43,33 @@ def linear_fill(sparse: np.ndarray) -> np.ndarray:
 
 
 BASELINES = {"nearest": nearest_fill, "linear": linear_fill}
+
+
+@dataclass(frozen=True)
+class BaselineMethod:
+    """A replay row that is a fill of the sparse input, not the network: what learning adds is read against it."""
+
+    name: str
+    adapts: bool = False
+    description: str = ""
+
+
+BASELINE_METHODS = {
+    "nearest": BaselineMethod("nearest", description="nearest-neighbour fill of the sparse input (no network)"),
+    "linear": BaselineMethod("linear", description="Delaunay-linear fill of the sparse input (no network)"),
+}
+
+
+class BaselineBackend:
+    """The replay backend of a baseline: `process` fills the frame's sparse input; rgb is not used."""
+
+    def __init__(self, name: str):
+        self.fill = BASELINES[name]
+
+    def process(self, rgb: np.ndarray, sparse: np.ndarray, index: int | None = None) -> "FrameResult":
+        from .engine import FrameResult  # lazily: the model card imports this module without the engine
+
+        t0 = time.perf_counter()
+        depth = self.fill(np.asarray(sparse, np.float32))
+        ms = (time.perf_counter() - t0) * 1000.0
+        return FrameResult(depth, {}, {"fill": ms, "total": ms}, 0)

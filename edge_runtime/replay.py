@@ -31,15 +31,22 @@ class ReplayResult:
     methods: dict[str, dict[str, Any]]
     rows: list[dict[str, Any]] = field(default_factory=list)  # one per method × trial × frame
     panel: dict[str, Any] = field(default_factory=dict)  # arrays of one frame for the qualitative panel
+    corruption: str | None = None  # `NAME:SEVERITY` applied to every frame's image, or None (clean)
 
     def summary(self) -> dict[str, Any]:
-        return {"data": self.data, "frames": self.frames, "trials": self.trials, "methods": self.methods}
+        out = {"data": self.data, "frames": self.frames, "trials": self.trials, "methods": self.methods}
+        return {**out, "corrupt": self.corruption} if self.corruption else out
+
+
+# what the engine's accuracy monitor reports on probe frames (FrameResult.monitor), written beside the true error
+MONITOR_KEYS = ("heldout_err_adapted_mm", "heldout_err_source_mm", "heldout_points")
 
 
 def replay(uri: str, methods: list[MethodSpec], factory: BackendFactory, *, trials: int, height: int, width: int,
            profile: dict[str, Any], progress: bool = True, max_frames: int | None = None,
-           trial_ids: list[int] | None = None) -> ReplayResult:
-    """`trial_ids` runs only those trials of range(trials) (a sweep cell is one trial); None runs them all."""
+           trial_ids: list[int] | None = None, corruption: str | None = None) -> ReplayResult:
+    """`trial_ids` runs only those trials of range(trials) (a sweep cell is one trial); None runs them all.
+    `corruption` (`NAME:SEVERITY`, adapters/corruptions.py) shifts every frame's image; None: the clean stream."""
     from tqdm import tqdm
 
     from adapters import open_source
@@ -49,7 +56,7 @@ def replay(uri: str, methods: list[MethodSpec], factory: BackendFactory, *, tria
     n_frames = 0
     stats: dict[str, list[dict]] = {m.name: [] for m in methods}
     for trial in (range(trials) if trial_ids is None else trial_ids):
-        source = open_source(uri, size=f"{height}x{width}", trial=trial)
+        source = open_source(uri, size=f"{height}x{width}", trial=trial, **({"corrupt": corruption} if corruption else {}))
         backends = {m.name: factory(m, trial) for m in methods}
         total = len(source) if max_frames is None else min(len(source), max_frames)
         n_frames = total
@@ -65,17 +72,22 @@ def replay(uri: str, methods: list[MethodSpec], factory: BackendFactory, *, tria
                 res = backend.process(frame.rgb, frame.sparse, k)
                 m = depth_metrics(res.depth, frame.gt, profile["eval_min"], profile["eval_max"],
                                   profile.get("bottom_crop"))
-                rows.append({"method": name, "trial": trial, "frame": k, "t": frame.t, **(m or {}),
+                monitor = getattr(res, "monitor", None) or {}  # probe frames of engines with a monitor only
+                rows.append({"method": name, "corruption": corruption or "clean", "trial": trial, "frame": k,
+                             "t": frame.t, **(m or {}), **{key: monitor[key] for key in MONITOR_KEYS if key in monitor},
                              **{f"ms_{s}": v for s, v in res.timings_ms.items()}, "steps": res.steps,
                              **res.losses, "events": ";".join(f"{e.kind}" for e in res.events)})
                 if trial == 0 and k == panel_at:
                     panel.setdefault("depth", {})[name] = res.depth
+                    if hasattr(backend, "weights_state"):  # the adapted weights, for the embedding figure
+                        panel.setdefault("weights", {})[name] = backend.weights_state()
             if trial == 0 and k == panel_at:
                 panel.update(rgb=frame.rgb, sparse=frame.sparse, gt=frame.gt, frame=k)
         for name, backend in backends.items():
             if hasattr(backend, "stats"):
                 stats[name].append(backend.stats.to_dict())
-    return ReplayResult(uri, n_frames, trials, summarise(rows, [m.name for m in methods], stats), rows, panel)
+    return ReplayResult(uri, n_frames, trials, summarise(rows, [m.name for m in methods], stats), rows, panel,
+                        corruption)
 
 
 def summarise(rows: list[dict[str, Any]], names: list[str], stats: dict[str, list[dict]] | None = None) -> dict[str, Any]:
@@ -97,15 +109,88 @@ def summarise(rows: list[dict[str, Any]], names: list[str], stats: dict[str, lis
         entry["stages_ms"] = {s: float(np.median([r.get(f"ms_{s}", 0.0) for r in mine])) for s in stages}
         if stats and stats.get(name):
             keys = ("nan_steps", "budget_skipped", "budget_shortened", "restores")
-            entry["guard"] = {k: int(sum(s[k] for s in stats[name])) for k in keys}
+            entry["guard"] = {k: int(sum(s.get(k, 0) for s in stats[name])) for k in keys}
+        faith = monitor_faithfulness(rows, name)
+        if faith is not None:
+            entry["monitor"] = faith
         out[name] = entry
     return out
+
+
+def _pearson(x: list[float], y: list[float]) -> float:
+    if len(x) < 3 or np.std(x) == 0 or np.std(y) == 0:
+        return float("nan")
+    return float(np.corrcoef(x, y)[0, 1])
+
+
+def monitor_faithfulness(rows: list[dict[str, Any]], name: str) -> dict[str, Any] | None:
+    """How well the monitor's held-out error (sparse points withheld from the input) tracks the true error, over
+    the probe frames of one method: Pearson r of held-out vs true MAE (`r_error`), and of the held-out gain
+    (adapted − source, what the monitor acts on) vs the true gain (method − `none` on the same frame and trial,
+    `r_gain`, when `none` ran). None when the method reported no probes."""
+    probes = [r for r in rows if r["method"] == name and "heldout_err_adapted_mm" in r and "mae_mm" in r]
+    if not probes:
+        return None
+    none = {(r["trial"], r["frame"]): r["mae_mm"] for r in rows if r["method"] == "none" and "mae_mm" in r}
+    out: dict[str, Any] = {
+        "probes": len(probes),
+        "heldout_err_adapted_mm": float(np.mean([r["heldout_err_adapted_mm"] for r in probes])),
+        "heldout_err_source_mm": float(np.mean([r["heldout_err_source_mm"] for r in probes])),
+        "r_error": _pearson([r["heldout_err_adapted_mm"] for r in probes], [r["mae_mm"] for r in probes]),
+    }
+    paired = [r for r in probes if (r["trial"], r["frame"]) in none]
+    if name != "none" and paired:
+        out["r_gain"] = _pearson([r["heldout_err_adapted_mm"] - r["heldout_err_source_mm"] for r in paired],
+                                 [r["mae_mm"] - none[(r["trial"], r["frame"])] for r in paired])
+    return out
+
+
+def robustness(clean: dict[str, Any], corrupted: dict[str, dict[str, Any]], reference: str = "none",
+               metric: str = "mae_mm") -> dict[str, Any]:
+    """RoboDepth-style robustness per method, from the clean run's `methods` and one `methods` per corruption:
+
+    - CE_c (corruption error) = E_c(method) / E_c(reference) · 100 %, the error under corruption c relative to the
+      un-adapted network's error under the same corruption; mCE = the mean of CE_c over the corruptions run
+      (100 % = as good as no adaptation; lower is better).
+    - RR_c (relative robustness) = E_clean(method) / E_c(method) · 100 %, the share of its clean accuracy a method
+      keeps under c (100 % = the corruption costs it nothing); mRR = the mean over the corruptions.
+
+    E is the mean over trials of `metric` (MAE in mm by default). RoboDepth sums over severities 1-5 per family;
+    here every `NAME:SEVERITY` run counts as one corruption."""
+    if reference not in clean:
+        raise ValueError(f"the mCE reference '{reference}' is not among the methods run")
+    out: dict[str, Any] = {"reference": reference, "metric": metric, "corruptions": list(corrupted), "methods": {}}
+    for name in clean:
+        e_clean = clean[name][metric]["mean"]
+        ce = {c: 100.0 * res[name][metric]["mean"] / res[reference][metric]["mean"] for c, res in corrupted.items()}
+        rr = {c: 100.0 * e_clean / res[name][metric]["mean"] for c, res in corrupted.items()}
+        out["methods"][name] = {
+            "clean": e_clean, "corrupted": {c: res[name][metric]["mean"] for c, res in corrupted.items()},
+            "mean_corrupted": float(np.mean([res[name][metric]["mean"] for res in corrupted.values()])),
+            "ce": ce, "rr": rr, "mce": float(np.mean(list(ce.values()))), "mrr": float(np.mean(list(rr.values()))),
+        }
+    return out
+
+
+def format_robustness(rob: dict[str, Any]) -> str:
+    """Methods × (clean, each corruption, their mean) in the metric's unit, then mCE and mRR in %."""
+    conds = rob["corruptions"]
+    width = max(9, *(len(c) for c in conds))
+    head = f"{'method':<15} {'clean':>{width}} " + " ".join(f"{c:>{width}}" for c in conds) + \
+        f" {'mean corr.':>{width + 1}} {'mCE %':>7} {'mRR %':>7}"
+    lines = [f"robustness ({rob['metric']}; mCE normalised by '{rob['reference']}' under each corruption)", head,
+             "-" * len(head)]
+    for name, e in rob["methods"].items():
+        lines.append(f"{name:<15} {e['clean']:>{width}.1f} " + " ".join(f"{e['corrupted'][c]:>{width}.1f}" for c in conds)
+                     + f" {e['mean_corrupted']:>{width + 1}.1f} {e['mce']:>7.1f} {e['mrr']:>7.1f}")
+    return "\n".join(lines)
 
 
 def format_table(result: ReplayResult) -> str:
     head = (f"{'method':<15} {'MAE mm':>16} {'RMSE mm':>16} {'iMAE 1/km':>14} {'iRMSE 1/km':>14} "
             f"{'ms median':>10} {'ms p95':>8}")
-    lines = [f"{result.data}: {result.frames} frames × {result.trials} trial(s)", head, "-" * len(head)]
+    shift = f", corrupt={result.corruption}" if result.corruption else ""
+    lines = [f"{result.data}{shift}: {result.frames} frames × {result.trials} trial(s)", head, "-" * len(head)]
     for name, e in result.methods.items():
         def ms(k: str) -> str:
             return f"{e[k]['mean']:.1f} ± {e[k]['std']:.1f}"

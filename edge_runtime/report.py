@@ -1,4 +1,6 @@
-"""The replay report folder: report.md, results.json, frames.csv, error_over_frames.png, panel.png."""
+"""The replay report folder: report.md, results.json, frames.csv, error_over_frames.png, panel.png; with
+`--corruptions` the robustness table (mCE, mRR); with an accuracy monitor monitor.png (held-out vs true error);
+with proxy embeddings (proxytta/embeddings.py) embeddings.png, their t-SNE (the paper's Supp. F)."""
 from __future__ import annotations
 
 import csv
@@ -11,14 +13,26 @@ import numpy as np
 
 from adapters.atomic import atomic_path, atomic_write_text
 
-from .replay import ReplayResult, format_table
+from .replay import MONITOR_KEYS, ReplayResult, format_robustness, format_table
 
 
-def write_report(result: ReplayResult, out_dir: str | Path, context: dict[str, Any]) -> Path:
+def write_report(result: ReplayResult, out_dir: str | Path, context: dict[str, Any],
+                 corrupted: dict[str, ReplayResult] | None = None, robustness: dict[str, Any] | None = None,
+                 embeddings: dict[str, Any] | None = None) -> Path:
+    """`result` is the clean run; `corrupted` the same methods per `NAME:SEVERITY`, `robustness` their mCE/mRR
+    (replay.robustness), `embeddings` the proxy vectors of the panel frame (proxytta/embeddings.py)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "results.json", json.dumps({**result.summary(), "context": context}, indent=2))
-    _write_csv(result.rows, out / "frames.csv")
+    corrupted = corrupted or {}
+    summary: dict[str, Any] = {**result.summary(), "context": context}
+    if corrupted:
+        summary["corruptions"] = {c: r.summary() for c, r in corrupted.items()}
+    if robustness:
+        summary["robustness"] = robustness
+    if embeddings:
+        summary["embedding"] = {k: v for k, v in embeddings.items() if k != "sets"}
+    atomic_write_text(out / "results.json", json.dumps(summary, indent=2))
+    _write_csv(result.rows + [r for res in corrupted.values() for r in res.rows], out / "frames.csv")
     _plot_errors(result, out / "error_over_frames.png")
     if result.panel:
         _plot_panel(result.panel, out / "panel.png", context.get("eval_max", 5.0))
@@ -28,10 +42,123 @@ def write_report(result: ReplayResult, out_dir: str | Path, context: dict[str, A
           "Per-stage latency (median ms):", ""]
     for name, e in result.methods.items():
         md.append(f"- {name}: " + ", ".join(f"{k} {v:.1f}" for k, v in e["stages_ms"].items()))
-    md += ["", "![error over frames](error_over_frames.png)", "", "![qualitative panel](panel.png)", "",
-           "Per-frame figures: `frames.csv`; everything above as JSON: `results.json`.", ""]
+    if corrupted:
+        md += ["", "## Under corruptions", "", "```", *(format_table(r) + "\n" for r in corrupted.values()), "```"]
+    if robustness:
+        md += ["", "```", format_robustness(robustness), "```", "",
+               "CE = MAE under the corruption / MAE of `none` under the same corruption; mCE its mean over the "
+               "corruptions (100 % = no better than not adapting). RR = clean MAE / MAE under the corruption, "
+               "mRR its mean (100 % = the corruption costs the method nothing)."]
+    md += ["", "![error over frames](error_over_frames.png)", "", "![qualitative panel](panel.png)"]
+    md += _monitor_section(result, out / "monitor.png")
+    md += _embedding_section(embeddings, out / "embeddings.png")
+    md += ["", "Per-frame figures: `frames.csv`; everything above as JSON: `results.json`.", ""]
     atomic_write_text(out / "report.md", "\n".join(md))
     return out
+
+
+def _monitor_section(result: ReplayResult, path: Path) -> list[str]:
+    """The accuracy monitor's faithfulness: per method, the held-out error of probe frames against the true error
+    (plot), and their correlation over frames (replay.monitor_faithfulness)."""
+    watched = {n: e["monitor"] for n, e in result.methods.items() if e.get("monitor")}
+    if not watched:
+        return []
+    _plot_monitor(result, list(watched), path)
+    md = ["", "## Accuracy monitor (held-out sparse points) against the true error", "",
+          "| method | probe frames | held-out MAE adapted / source mm | r(held-out, true MAE) | r(held-out gain, true gain vs none) |",
+          "|---|---|---|---|---|"]
+    for n, f in watched.items():
+        gain = f"{f['r_gain']:.2f}" if "r_gain" in f and np.isfinite(f["r_gain"]) else "—"
+        md.append(f"| {n} | {f['probes']} | {f['heldout_err_adapted_mm']:.1f} / {f['heldout_err_source_mm']:.1f} "
+                  f"| {f['r_error']:.2f} | {gain} |")
+    return md + ["", "Pearson r over probe frames (all trials); gain = adapted − source (held-out) against "
+                     "method − none (true MAE, same frame).", "", "![monitor](monitor.png)"]
+
+
+def _plot_monitor(result: ReplayResult, names: list[str], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_t, ax_s) = plt.subplots(1, 2, figsize=(11, 4))
+    for name in names:
+        probes = [r for r in result.rows if r["method"] == name and MONITOR_KEYS[0] in r and "mae_mm" in r]
+        frames = sorted({r["frame"] for r in probes})
+        held = [np.mean([r[MONITOR_KEYS[0]] for r in probes if r["frame"] == f]) for f in frames]
+        true = [np.mean([r["mae_mm"] for r in probes if r["frame"] == f]) for f in frames]
+        line = ax_t.plot(frames, true, label=f"{name} true MAE")[0]
+        ax_t.plot(frames, held, "--", color=line.get_color(), label=f"{name} held-out")
+        ax_s.scatter([r["mae_mm"] for r in probes], [r[MONITOR_KEYS[0]] for r in probes], s=12, label=name)
+    ax_t.set_xlabel("frame (probe frames, mean over trials)")
+    ax_t.set_ylabel("mm")
+    ax_t.legend(fontsize=7)
+    ax_s.set_xlabel("true MAE on the frame (mm)")
+    ax_s.set_ylabel("held-out sparse-point MAE (mm)")
+    ax_s.legend(fontsize=7)
+    for ax in (ax_t, ax_s):
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"accuracy monitor vs ground truth: {result.data}", fontsize=8)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
+    plt.close(fig)
+
+
+def _embedding_section(emb: dict[str, Any] | None, path: Path) -> list[str]:
+    if not emb:
+        return []
+    if "skipped" in emb:
+        return ["", f"Proxy-embedding figure not drawn: {emb['skipped']}."]
+    _plot_embeddings(emb, path)
+    return ["", "## Proxy embeddings (t-SNE, the paper's Supp. F)", "",
+            f"{emb['pixels']} pixels of frame {emb['frame']}: q = g'(e(I,z)) and p = h(g(e(I0,z))) with the source "
+            f"adaptation layer (before) and the one `{emb['method']}` ended the stream with (adapted); one t-SNE of "
+            f"all four sets. Mean cosine q·p over every pixel: {emb['cos_before']:.3f} before, "
+            f"{emb['cos_after']:.3f} adapted.", "", "![proxy embeddings](embeddings.png)"]
+
+
+def tsne_2d(sets: dict[str, np.ndarray], seed: int = 0) -> dict[str, np.ndarray]:
+    """One joint t-SNE of every set (so distances across sets mean something), split back per set."""
+    from sklearn.manifold import TSNE
+
+    names = list(sets)
+    x = np.concatenate([sets[n] for n in names]).astype(np.float64)
+    x /= np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)  # the loss is a cosine: compare directions
+    y = TSNE(n_components=2, perplexity=min(30.0, (len(x) - 1) / 3), init="pca", random_state=seed).fit_transform(x)
+    out, start = {}, 0
+    for n in names:
+        out[n] = y[start : start + len(sets[n])]
+        start += len(sets[n])
+    return out
+
+
+def _plot_embeddings(emb: dict[str, Any], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pts = tsne_2d(emb["sets"])
+    colours = {"(I,z)": "tab:blue", "(I0,z)": "tab:orange"}
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.6), sharex=True, sharey=True)
+    for ax, when in zip(axes, ("before", "adapted")):
+        other = "adapted" if when == "before" else "before"
+        for key in ("(I,z)", "(I0,z)"):
+            ax.scatter(*pts[f"{key} {other}"].T, s=4, color="lightgrey")
+        for key in ("(I,z)", "(I0,z)"):
+            ax.scatter(*pts[f"{key} {when}"].T, s=6, color=colours[key], label=f"{key} {when}")
+        ax.set_title(f"{'before adaptation' if when == 'before' else 'after adaptation (' + emb['method'] + ')'}",
+                     fontsize=9)
+        ax.legend(fontsize=7, markerscale=2)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.suptitle(f"proxy embeddings, frame {emb['frame']}, {emb['pixels']} pixels (grey: the other panel's)",
+                 fontsize=9)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
+    plt.close(fig)
 
 
 def _write_csv(rows: list[dict[str, Any]], path: Path) -> None:

@@ -17,13 +17,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", default=SAMPLE_STREAM, help="source URI with ground truth (default: the built-in "
                    "shifted synthetic stream %(default)s)")
     p.add_argument("--methods", default=DEFAULT_METHODS, help="comma-separated: none, lz, lz-lsm, proxytta-fast "
-                   "(fast bundle), proxytta, bn-adapt-loss (full bundle), bn-adapt, cotta (torch backend only); "
-                   "default %(default)s")
+                   "(fast bundle), proxytta, bn-adapt-loss (full bundle), bn-adapt, cotta (torch backend only), and "
+                   "the no-network fills of the sparse input nearest, linear; default %(default)s")
     p.add_argument("--backend", choices=("onnx", "torch"), default="onnx",
                    help="onnx: the edge engine (onnxruntime + torch layer); torch: the pure-torch reference")
     p.add_argument("--model", default=None, help=f"model folder for --backend torch (default {DEFAULT_MODEL})")
     p.add_argument("--trials", type=int, default=3, help="trials (seeds of the sparse sampler), default %(default)s")
     p.add_argument("--frames", type=int, default=None, help="use at most N frames of the stream")
+    p.add_argument("--corruptions", default=None, metavar="NAME:SEV,...",
+                   help="also run the stream under these image corruptions (e.g. dark:3,fog:3,motion_blur:3,"
+                        "gaussian_noise:3,jpeg:3; families in adapters/corruptions.py) and report each method's mCE "
+                        "and mRR (RoboDepth-style, normalised by 'none', which must be among --methods)")
     p.add_argument("--report", default=None, help="write report.md, results.json, frames.csv and plots here")
     p.add_argument("--json", action="store_true", help="print the results as one JSON object on the last line")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -34,34 +38,74 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from adapters.corruptions import parse_list
     from adapters.errors import KitError
+    from edge_runtime.baselines import BASELINE_METHODS, BaselineBackend
     from edge_runtime.bundle import load_bundle
-    from edge_runtime.replay import format_table, replay
+    from edge_runtime.presets import load_presets
+    from edge_runtime.replay import format_robustness, format_table, replay, robustness
     from edge_runtime.report import write_report
 
     from .defaults import engine_factory, resolve_methods, set_threads, torch_factory
 
     if args.trials < 1:
         raise KitError(f"--trials must be at least 1, got {args.trials}")
+    names = [n.strip() for n in args.methods.split(",") if n.strip()]
+    corruptions = []
+    if args.corruptions:
+        try:
+            corruptions = [str(c) for c in parse_list(args.corruptions)]
+        except ValueError as exc:
+            raise KitError(f"--corruptions {args.corruptions}: {exc}") from None
+        if "none" not in names:
+            raise KitError("--corruptions: mCE is normalised by the un-adapted network, so --methods must include 'none'")
+        if "corrupt=" in args.data:
+            raise KitError(f"--corruptions with a --data URI that already has corrupt=: {args.data}")
     set_threads(args.threads)
     bundle = load_bundle(args.bundle)
-    from edge_runtime.presets import load_presets
-
-    methods = resolve_methods(bundle, args.methods, args, presets=load_presets(args.presets) if args.presets else None)
+    networks = ",".join(n for n in names if n not in BASELINE_METHODS)
+    resolved = iter(resolve_methods(bundle, networks, args, presets=load_presets(args.presets) if args.presets
+                                    else None) if networks else [])
+    methods = [BASELINE_METHODS[n] if n in BASELINE_METHODS else next(resolved) for n in names]  # the user's order
     m = bundle.manifest
-    if args.backend == "onnx":
-        factory = engine_factory(bundle, args)
-    else:
-        factory = torch_factory(args.model or m.get("source_model") or DEFAULT_MODEL, args)
-    result = replay(args.data, methods, factory, trials=args.trials, height=m["input"]["height"],
-                    width=m["input"]["width"], profile=m["profile"], progress=not args.quiet, max_frames=args.frames)
+    model_dir = args.model or m.get("source_model") or DEFAULT_MODEL
+    network_factory = engine_factory(bundle, args) if args.backend == "onnx" else torch_factory(model_dir, args)
+
+    def factory(method, trial: int):
+        return BaselineBackend(method.name) if method.name in BASELINE_METHODS else network_factory(method, trial)
+
+    def run_one(corruption: str | None):
+        return replay(args.data, methods, factory, trials=args.trials, height=m["input"]["height"],
+                      width=m["input"]["width"], profile=m["profile"], progress=not args.quiet,
+                      max_frames=args.frames, corruption=corruption)
+
+    result = run_one(None)
     print(format_table(result))
+    shifted = {}
+    for c in corruptions:
+        shifted[c] = run_one(c)
+        print(format_table(shifted[c]))
+    rob = robustness(result.methods, {c: r.methods for c, r in shifted.items()}) if shifted else None
+    if rob:
+        print(format_robustness(rob))
     if args.report:
         command = "proxytta " + " ".join(shlex.quote(a) for a in sys.argv[1:])
         out = write_report(result, args.report, {"command": command, "bundle": str(args.bundle),
                                                  "backend": args.backend, "mode": args.mode, "threads": args.threads,
-                                                 "eval_max": m["profile"]["eval_max"]})
+                                                 "eval_max": m["profile"]["eval_max"]},
+                           corrupted=shifted, robustness=rob, embeddings=_embeddings(result, bundle, model_dir))
         print(f"report: {Path(out) / 'report.md'}")
     if args.json:
-        print(json.dumps(result.summary()))
+        summary = result.summary()
+        if rob:  # the clean run keeps the documented shape; the shifted runs and the robustness are added beside it
+            summary["corruptions"] = {c: r.summary() for c, r in shifted.items()}
+            summary["robustness"] = rob
+        print(json.dumps(summary))
     return 0
+
+
+def _embeddings(result, bundle, model_dir) -> dict | None:
+    """Proxy embeddings of the report's panel frame, or None (the torch model is needed; see proxytta/embeddings)."""
+    from .embeddings import panel_embeddings
+
+    return panel_embeddings(result.panel, bundle, model_dir)
