@@ -18,6 +18,8 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("run", "proxytta.cmd_run", "adapt live on a camera / range sensor, with status lines and saved state"),
     ("record", "proxytta.cmd_record", "record any source to the kit's folder: format"),
     ("bench", "proxytta.cmd_bench", "time the edge runtime against the pure-torch reference, side by side"),
+    ("sweep", "proxytta.cmd_sweep", "a replay grid (streams × methods × trials × settings) on Ray, resumable, with a report"),
+    ("tune", "proxytta.cmd_tune", "choose each method's preset from a sweep: a preset file or a new bundle"),
 ]
 
 

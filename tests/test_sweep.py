@@ -1,0 +1,161 @@
+"""Sweeps on a local Ray instance (one per module, 2 CPUs): a grid's cells give exactly the figures of the
+equivalent `replay` runs, a killed sweep resumes computing only the missing cells, a failing cell is reported and
+the others complete; grid files, corruptions in URIs and the parameter rules."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from edge_runtime.metrics import METRICS
+from proxytta.cli import main
+from sweeps.grid import Grid, GridError, applies, expand, load_grid_file, with_corruption
+from tests.conftest import TINY_STREAM
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def ray_local():
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="WARNING")
+    yield ray.get_runtime_context().gcs_address
+    ray.shutdown()
+
+
+def _json_last_line(capsys) -> dict:
+    return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+
+
+def _sweep(capsys, bundle, out, *extra) -> dict:
+    assert main(["sweep", "--bundle", str(bundle), "--out", str(out), "--quiet", "--json", *extra]) == 0
+    return _json_last_line(capsys)
+
+
+def test_a_2x2x2_grid_gives_the_figures_of_the_equivalent_replays(tiny_bundle, ray_local, tmp_path, capsys):
+    # 2 methods × 2 learning rates × 2 trials = 8 cells, each one trial of one method
+    res = _sweep(capsys, tiny_bundle, tmp_path / "sw", "--data", TINY_STREAM, "--methods", "lz-lsm,proxytta-fast",
+                 "--lr", "1e-4,3e-3", "--trials", "2")
+    assert res["cells"] == {"total": 8, "done": 8, "failed": 0, "computed": 8, "cached": 0}
+    assert len(list((tmp_path / "sw" / "cells").glob("*.json"))) == 8
+    by_lr = {r["setting"]["lr"]: r for r in res["results"]}
+    assert set(by_lr) == {1e-4, 3e-3}
+    for lr, r in by_lr.items():
+        assert main(["replay", "--bundle", str(tiny_bundle), "--data", TINY_STREAM, "--methods",
+                     "lz-lsm,proxytta-fast", "--lr", str(lr), "--trials", "2", "--threads", "1", "--quiet",
+                     "--json"]) == 0
+        rep = _json_last_line(capsys)
+        assert (r["data"], r["frames"], r["trials"]) == (rep["data"], rep["frames"], rep["trials"])
+        assert set(r["methods"]) == set(rep["methods"])
+        for name, e in rep["methods"].items():
+            for metric in METRICS:  # exactly: the same replay function, seeds and thread count
+                assert r["methods"][name][metric] == e[metric], (lr, name, metric)
+            assert r["methods"][name]["guard"] == e["guard"]
+            assert r["methods"][name]["latency_ms"]["median"] > 0
+    # the learning rate reached the cells: the two settings differ
+    assert by_lr[1e-4]["methods"]["lz-lsm"]["mae_mm"] != by_lr[3e-3]["methods"]["lz-lsm"]["mae_mm"]
+    assert set(res["best"]) == {"lz-lsm", "proxytta-fast"}
+    for name in ("report.md", "results.json", "mae_over_frames.png", "accuracy_vs_latency.png"):
+        assert (tmp_path / "sw" / name).stat().st_size > 0, name
+    # a re-run with one more method computes only that method's cells
+    res2 = _sweep(capsys, tiny_bundle, tmp_path / "sw", "--data", TINY_STREAM, "--methods",
+                  "none,lz-lsm,proxytta-fast", "--lr", "1e-4,3e-3", "--trials", "2")
+    assert res2["cells"] == {"total": 10, "done": 10, "failed": 0, "computed": 2, "cached": 8}  # none ignores lr
+
+
+def test_a_killed_sweep_resumes_computing_only_the_missing_cells(tiny_bundle, ray_local, tmp_path, capsys):
+    out = tmp_path / "sw"
+    args = ["--bundle", str(tiny_bundle), "--out", str(out), "--data", TINY_STREAM, "--methods",
+            "lz-lsm,proxytta-fast", "--w-sm", "0.4,0.8", "--trials", "2", "--quiet"]
+    # a second driver on the same Ray instance (its bundle goes through the object store), killed mid-way
+    proc = subprocess.Popen([sys.executable, "-m", "proxytta.cli", "sweep", *args, "--address", ray_local],
+                            cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    cells = out / "cells"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None and not any(cells.glob("*.json")):
+        time.sleep(0.05)
+    assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    proc.stderr.close()
+    kept = {p.stem for p in cells.glob("*.json")}
+    assert 0 < len(kept) < 8
+    assert not list(cells.glob(".*.tmp"))  # written atomically: no half files
+    for p in cells.glob("*.json"):
+        json.loads(p.read_text())
+    res = _sweep(capsys, tiny_bundle, out, *args[4:])
+    assert res["cells"]["computed"] == 8 - len(kept) and res["cells"]["cached"] == len(kept)
+    assert res["cells"]["done"] == 8
+    assert {p.stem for p in cells.glob("*.json")} >= kept
+
+
+def test_a_failing_cell_is_reported_retried_once_and_the_others_complete(tiny_bundle, ray_local, tmp_path, capsys):
+    missing = f"folder:{tmp_path / 'no-such-recording'}"
+    res = _sweep(capsys, tiny_bundle, tmp_path / "sw", "--data", f"{TINY_STREAM},{missing}", "--methods", "lz-lsm",
+                 "--trials", "1")
+    assert res["cells"]["total"] == 2 and res["cells"]["done"] == 1 and res["cells"]["failed"] == 1
+    (fail,) = res["failed"]
+    assert fail["data"] == missing and fail["attempts"] == 2
+    assert "SourceError" in fail["error"] and "does not exist" in fail["error"]
+    ok = [r for r in res["results"] if r["data"] == TINY_STREAM]
+    assert ok and ok[0]["methods"]["lz-lsm"]["mae_mm"]["mean"] > 0
+    assert "Failed cells" in (tmp_path / "sw" / "report.md").read_text()
+
+
+def test_corruptions_are_url_encoded_query_additions():
+    assert with_corruption("tum:/d/fr1", "fog:3") == "tum:/d/fr1?corrupt=fog:3"
+    assert with_corruption(TINY_STREAM, "gaussian_noise:2") == TINY_STREAM + "&corrupt=gaussian_noise:2"
+    assert with_corruption("folder:/a b?x=1", None) == "folder:/a b?x=1"
+    with pytest.raises(GridError, match="already has corrupt="):
+        with_corruption("tum:/d?corrupt=fog:1", "fog:3")
+
+
+def test_swept_weights_reach_only_the_methods_that_use_them(tiny_bundle):
+    from edge_runtime.bundle import load_bundle
+    from sweeps.runner import base_methods
+
+    bundle = load_bundle(tiny_bundle)
+    table = base_methods(bundle, ["none", "lz", "lz-lsm", "proxytta-fast"])
+    assert [p for p in ("lr", "w_sm", "w_proxy") if applies(p, table["lz"])] == ["lr"]
+    assert applies("w_sm", table["lz-lsm"]) and not applies("w_proxy", table["lz-lsm"])
+    assert not any(applies(p, table["none"]) for p in ("lr", "inner_iter", "w_z"))
+    grid = Grid(str(tiny_bundle), ["synthetic:indoor?frames=2"], list(table), trials=2,
+                values={"w_proxy": [0.2, 0.4], "corruptions": ["none", "fog:3"]})
+    cells, index = expand(grid, table, "h")
+    # 2 streams (plain, fog) × 2 trials × (none, lz, lz-lsm once each + proxytta-fast twice)
+    assert len(cells) == 2 * 2 * 5
+    assert len(index) == 2 * 2 * 4 and {c.data for c in cells} == {"synthetic:indoor?frames=2",
+                                                                  "synthetic:indoor?frames=2&corrupt=fog:3"}
+    assert {c.method["w_proxy"] for c in cells if c.method["name"] == "proxytta-fast"} == {0.2, 0.4}
+    assert {c.method["w_proxy"] for c in cells if c.method["name"] == "lz-lsm"} == {0.0}
+
+
+def test_grid_file_and_its_errors(tiny_bundle, tmp_path, capsys):
+    from proxytta.cmd_sweep import add_arguments, build_grid
+    import argparse
+
+    good = tmp_path / "grid.toml"
+    good.write_text(f'bundle = "{tiny_bundle}"\ndata = ["{TINY_STREAM}"]\nmethods = ["lz-lsm"]\ntrials = 2\n'
+                    '[grid]\nlr = [1e-4, 2e-4]\nmode = ["low-latency"]\n')
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    grid = build_grid(p.parse_args(["--grid", str(good), "--out", "x", "--trials", "3"]))
+    assert grid.data == [TINY_STREAM] and grid.methods == ["lz-lsm"] and grid.trials == 3  # the option wins
+    assert grid.values == {"lr": [1e-4, 2e-4], "mode": ["low-latency"]} and grid.swept() == ["lr"]
+    for text, msg in [('[grid]\nlearning_rate = [1]\n', "unknown key 'learning_rate'"),
+                      ('[grid]\nlr = 0.1\n', "must be a non-empty list"),
+                      ('trials = "3"\n', "'trials' must be an integer"),
+                      ('colour = 1\n', "unknown key 'colour'")]:
+        bad = tmp_path / "bad.toml"
+        bad.write_text(text)
+        with pytest.raises(GridError, match=msg):
+            load_grid_file(bad)
+    assert main(["sweep", "--out", str(tmp_path / "o"), "--bundle", str(tiny_bundle), "--corruptions", "fog"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "NAME:SEVERITY" in err[0]
+    assert main(["sweep", "--out", str(tmp_path / "o"), "--bundle", str(tiny_bundle), "--lr", "fast"]) == 1
+    assert "'fast' is not a number" in capsys.readouterr().err
