@@ -59,7 +59,8 @@ def plot_frames(entries: list[dict[str, Any]], best: dict[str, dict[str, Any]], 
         ax.set_xlabel("frame")
         ax.set_ylabel("MAE mm, mean over trials")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        if ax.get_lines():
+            ax.legend(fontsize=7)
     fig.tight_layout()
     _save(fig, path)
 

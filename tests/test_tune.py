@@ -1,0 +1,103 @@
+"""`proxytta tune` on a small sweep (local Ray, 2 CPUs): the presets it writes, as a file or a new bundle, are the
+sweep's best settings on the chosen streams, and `replay` then uses them (its figures equal the chosen cells');
+bad preset files are refused in one line."""
+import json
+
+import pytest
+
+from edge_runtime.bundle import load_bundle
+from edge_runtime.presets import PresetError, load_presets
+from proxytta.cli import main
+from tests.conftest import TINY_STREAM
+
+OTHER = TINY_STREAM.replace("seed=5", "seed=6")
+
+
+@pytest.fixture(scope="module")
+def sweep(tiny_bundle, tmp_path_factory):
+    ray = pytest.importorskip("ray")
+    out = tmp_path_factory.mktemp("sweep") / "sw"
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="WARNING")
+    try:
+        assert main(["sweep", "--bundle", str(tiny_bundle), "--out", str(out), "--data", f"{TINY_STREAM},{OTHER}",
+                     "--methods", "none,proxytta-fast", "--lr", "1e-4,3e-3", "--trials", "1", "--quiet"]) == 0
+    finally:
+        ray.shutdown()
+    return out, json.loads((out / "results.json").read_text())
+
+
+def _mae(results: dict, data: str, lr: float) -> float:
+    (r,) = [r for r in results["results"] if r["data"] == data and r["setting"]["lr"] == lr]
+    return r["methods"]["proxytta-fast"]["mae_mm"]["mean"]
+
+
+def _replay_mae(capsys, *args) -> float:
+    assert main(["replay", "--data", TINY_STREAM, "--methods", "proxytta-fast", "--trials", "1", "--threads", "1",
+                 "--quiet", "--json", *args]) == 0
+    return json.loads(capsys.readouterr().out.strip().splitlines()[-1])["methods"]["proxytta-fast"]["mae_mm"]["mean"]
+
+
+def test_tune_writes_a_preset_file_that_replay_uses(sweep, tiny_bundle, tmp_path, capsys):
+    out, results = sweep
+    best_lr = min((1e-4, 3e-3), key=lambda lr: _mae(results, TINY_STREAM, lr))
+    path = tmp_path / "presets.json"
+    assert main(["tune", "--sweep", str(out), "--presets", str(path), "--streams", TINY_STREAM]) == 0
+    presets = load_presets(path)
+    assert set(presets) == {"proxytta-fast"}  # none has nothing to tune
+    assert presets["proxytta-fast"].lr == best_lr
+    chosen = json.loads(path.read_text())["chosen"]["proxytta-fast"]
+    assert chosen["streams"] == [TINY_STREAM] and chosen["metric"] == "mae_mm"
+    assert chosen["value"] == _mae(results, TINY_STREAM, best_lr)
+    # replay with the file gives the chosen cell's figure exactly, and not the bundle preset's (lr 2e-4)
+    with_presets = _replay_mae(capsys, "--bundle", str(tiny_bundle), "--presets", str(path))
+    assert with_presets == _mae(results, TINY_STREAM, best_lr)
+    assert _replay_mae(capsys, "--bundle", str(tiny_bundle)) != with_presets
+
+
+def test_tune_chooses_by_the_mean_over_the_validation_streams(sweep, tmp_path):
+    out, results = sweep
+    mean = {lr: (_mae(results, TINY_STREAM, lr) + _mae(results, OTHER, lr)) / 2 for lr in (1e-4, 3e-3)}
+    path = tmp_path / "p.json"
+    assert main(["tune", "--sweep", str(out), "--presets", str(path)]) == 0  # default: every stream of the sweep
+    assert load_presets(path)["proxytta-fast"].lr == min(mean, key=mean.get)
+    chosen = json.loads(path.read_text())["chosen"]["proxytta-fast"]
+    assert sorted(chosen["streams"]) == sorted([TINY_STREAM, OTHER])
+    assert chosen["value"] == pytest.approx(min(mean.values()), rel=1e-12)
+
+
+def test_tune_writes_a_new_bundle_with_its_presets_and_hashes(sweep, tiny_bundle, tmp_path, capsys):
+    out, results = sweep
+    new = tmp_path / "tuned"
+    assert main(["tune", "--sweep", str(out), "--out", str(new), "--streams", OTHER]) == 0
+    best_lr = min((1e-4, 3e-3), key=lambda lr: _mae(results, OTHER, lr))
+    bundle = load_bundle(new)  # every listed file present with its sha256
+    assert bundle.presets["proxytta-fast"]["lr"] == best_lr
+    assert bundle.manifest["presets_chosen"]["proxytta-fast"]["streams"] == [OTHER]
+    src = load_bundle(tiny_bundle)
+    assert bundle.manifest["files"] == src.manifest["files"] and src.presets["proxytta-fast"]["lr"] == 2e-4
+    assert _replay_mae(capsys, "--bundle", str(new)) == _mae(results, TINY_STREAM, best_lr)
+    # never over an existing folder; an unknown validation stream is named
+    assert main(["tune", "--sweep", str(out), "--out", str(new)]) == 1
+    assert "already exists" in capsys.readouterr().err
+    assert main(["tune", "--sweep", str(out), "--presets", str(tmp_path / "x.json"), "--streams", "tum:/x"]) == 1
+    assert "'tum:/x' is not a stream of the sweep" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("doc,msg", [
+    ({"schema": "other/1", "presets": {}}, "schema is 'other/1'"),
+    ({"schema": "proxytta-presets/1", "presets": {"lz": {"name": "lz", "updates": "adapter", "bn": "running",
+                                                          "learning_rate": 1}}}, "unknown field(s) learning_rate"),
+    ({"schema": "proxytta-presets/1", "presets": {"lz": {"name": "lz-lsm", "updates": "adapter", "bn": "running"}}},
+     "field 'name' is 'lz-lsm', expected 'lz'"),
+    ({"schema": "proxytta-presets/1", "presets": {"lz": {"name": "lz", "updates": "adapter", "bn": "running",
+                                                          "lr": "fast"}}}, "field 'lr' must be a number"),
+    ({"schema": "proxytta-presets/1", "presets": {"lz": {"name": "lz", "bn": "running"}}}, "updates missing"),
+])
+def test_bad_preset_files_are_refused_in_one_line(tiny_bundle, tmp_path, capsys, doc, msg):
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(PresetError, match=msg.replace("(", r"\(").replace(")", r"\)")):
+        load_presets(path)
+    assert main(["replay", "--bundle", str(tiny_bundle), "--presets", str(path), "--quiet"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(path) in err[0]
