@@ -217,7 +217,10 @@ def _versions() -> dict[str, str]:
 
 
 def _model_section(model: EdgeDC, heads: ProxyHeads) -> dict[str, Any]:
-    return {"config": asdict(model.cfg), "parameters": {
+    from .archs import weights_sha256
+
+    return {"arch": getattr(model.cfg, "arch", "edgedc"), "weights_sha256": weights_sha256(model),
+            "config": asdict(model.cfg), "parameters": {
         "total": count_parameters(model), "adapter": count_parameters(model.adapter),
         "decoder": sum(count_parameters(m) for m in model.decoder_modules()), "proxy_heads": count_parameters(heads)}}
 

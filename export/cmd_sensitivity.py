@@ -7,6 +7,8 @@ import json
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", required=True, help="model folder (from proxytta train)")
+    p.add_argument("--arch", default=None, help="the network the model folder must hold (edgedc, msgchn or "
+                   "package.module:Class; default: what its config.json says)")
     p.add_argument("--data", required=True, help="source URI with ground truth, e.g. tum:PATH?size=240x320")
     p.add_argument("--json", action="store_true", help="print the table as one JSON object on the last line")
 
@@ -16,7 +18,7 @@ def run(args: argparse.Namespace) -> int:
     from .model import load_model
     from .train import FrameBank
 
-    model, _ = load_model(args.model)
+    model, _ = load_model(args.model, args.arch)
     res = sensitivity(model, FrameBank([args.data], progress=True))
     print(f"{'input':<8} {'MAE mm':>9} {'RMSE mm':>9} {'iMAE':>8} {'iRMSE':>8}")
     for name, m in res.items():

@@ -8,8 +8,11 @@ import sys
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default="default", help="training preset: default (indoor, synthetic + 7-Scenes, "
-                   "240×320) or tiny (a seconds-long smoke run)")
+                   "240×320, EdgeDC with image-guided propagation), smoke (the same recipe in minutes), msgchn, "
+                   "sim2real (synthetic only), edgedc-plain (the previous default) or tiny (seconds)")
     p.add_argument("--out", required=True, help="model folder to write (weights, config, card, log, checkpoints)")
+    p.add_argument("--arch", default=None, help="the network to train: edgedc, msgchn or package.module:Class "
+                   "(default: the preset's); its config.json records it")
     p.add_argument("--seed", type=int, default=None, help="override the preset's seed")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
     p.add_argument("--no-card", action="store_true", help="skip the model-card measurements")
@@ -27,6 +30,8 @@ def run(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     preset = get_preset(args.preset, seed=args.seed)
+    if args.arch:
+        preset.model = {**preset.model, "arch": args.arch}
     summary = train(preset, args.out)
     out = Path(args.out)
     print(f"trained in {summary['train_seconds'] / 60:.1f} min; source validation MAE {summary['val']['mae_mm']:.1f} mm, "

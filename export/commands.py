@@ -8,6 +8,8 @@ import sys
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", required=True, help="model folder (config.json, model.safetensors, proxy_heads)")
+    parser.add_argument("--arch", default=None, help="the network the model folder must hold (edgedc, msgchn or "
+                        "package.module:Class; default: what its config.json says)")
     parser.add_argument("--height", type=int, required=True, help="input height (a multiple of 16)")
     parser.add_argument("--width", type=int, required=True, help="input width (a multiple of 16)")
     parser.add_argument("--out", required=True, help="bundle folder to write, e.g. bundles/default")
@@ -37,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
         raise KitError("--int8 needs --calib URI (frames to calibrate the activation ranges on)")
     if args.calib and not args.int8:
         raise KitError("--calib is only used with --int8")
-    model, heads = load_model(args.model)
+    model, heads = load_model(args.model, args.arch)
     variants = ("fast", "full") if args.variant == "both" else (args.variant,)
     result = export_bundle(model, heads, args.height, args.width, args.out, variants=variants, fp16=args.fp16,
                            int8_calib=args.calib if args.int8 else None, opset=args.opset, parity_uri=args.parity,

@@ -33,6 +33,7 @@ IMAGE_STD = (0.229, 0.224, 0.225)
 
 @dataclass
 class ModelConfig:
+    arch: str = "edgedc"  # a name in export/archs.py or an import path `package.module:Class`
     profile: str = "indoor"
     width: int = 32  # channels C at 1/4 resolution (the adaptation layer is C→C there)
     adapter: str = "conv"  # "conv" (a single 3×3 conv, the paper's default) or "2layers" (residual)
@@ -51,7 +52,6 @@ class ModelConfig:
     @classmethod
     def from_json(cls, text: str) -> "ModelConfig":
         d = json.loads(text)
-        d.pop("arch", None)  # the registry key (export/archs.py), not a constructor argument
         if "dilations" in d:
             d["dilations"] = tuple(d["dilations"])
         return cls(**d)
@@ -73,15 +73,56 @@ def up_bn(cin: int, cout: int) -> nn.Sequential:
     return nn.Sequential(nn.ConvTranspose2d(cin, cout, 4, 2, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=False))
 
 
-class EdgeDC(nn.Module):
-    """Two-branch depth completion for small CPUs: image and sparse-depth encoders fused at 1/4 and 1/8,
-    a decoder with depth-branch skips, BatchNorm everywhere after the adaptation point."""
+class ContractNet(nn.Module):
+    """What every network the kit trains and exports shares (docs/BRING_YOUR_OWN_NETWORK.md). A subclass is built
+    from a ModelConfig (`width` = the adaptation layer's channels, its own options in `extra`), creates
+    `self.adapter = make_adaptation_layer(cfg.adapter, cfg.width)`, sets `proxy_channels` (channels of the
+    proxy feature map) and implements encode / decode / proxy_feature / decoder_modules."""
+
+    proxy_channels: int
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.cfg = cfg
         self.profile: Profile = get_profile(cfg.profile)
+
+    def adapt(self, image_feature: torch.Tensor) -> torch.Tensor:
+        return self.adapter(image_feature)
+
+    def forward(self, rgb: torch.Tensor, sparse: torch.Tensor) -> torch.Tensor:
+        feats = self.encode(rgb, sparse)
+        return self.decode(self.adapt(feats.image), feats)[0]
+
+    def decoder_modules(self) -> list[nn.Module]:
+        raise NotImplementedError
+
+    def decoder_batchnorms(self) -> dict[str, nn.BatchNorm2d]:
+        """The BatchNorm2d layers after the adaptation point, by module path (what ProxyTTA's full variant adapts)."""
+        names = {id(m): n for n, m in self.named_modules()}
+        return {names[id(m)]: m for mod in self.decoder_modules() for m in mod.modules()
+                if isinstance(m, nn.BatchNorm2d)}
+
+    def null_image(self, like: torch.Tensor) -> torch.Tensor:
+        """The null image I0 of the paper: all zeros (black) in input space."""
+        return torch.zeros_like(like)
+
+    def sparse_inputs(self, sparse: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(clamped sparse depth, validity, the densified prior) in metres: the usual start of a depth branch."""
+        z = sparse.clamp(0.0, self.profile.max_input_depth)
+        valid = (z > 0).to(z.dtype)
+        prior = densify(z, valid).clamp(self.profile.min_depth, self.profile.max_depth)
+        return z, valid, prior
+
+
+class EdgeDC(ContractNet):
+    """Two-branch depth completion for small CPUs: image and sparse-depth encoders fused at 1/4 and 1/8,
+    a decoder with depth-branch skips, BatchNorm everywhere after the adaptation point; optionally
+    (cfg.propagation > 0) image-guided propagation of its depth as the last step."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__(cfg)
         c = cfg.width
+        self.proxy_channels = 2 * c
         self.register_buffer("mean", torch.tensor(IMAGE_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGE_STD).view(1, 3, 1, 1), persistent=False)
         # image branch (frozen at test time; its output is what m_φ adapts)
@@ -113,22 +154,16 @@ class EdgeDC(nn.Module):
             self.affinity = nn.Sequential(nn.Conv2d(c, 9 * 16, 1), nn.PixelShuffle(4))
             nn.init.zeros_(self.affinity[0].weight)  # starts as a uniform 3×3 blend: a stable propagation
             nn.init.zeros_(self.affinity[0].bias)
-            self.register_buffer("shifts", neighbour_kernels(), persistent=False)
 
     # -- the interface -------------------------------------------------------------------------------------
     def encode(self, rgb: torch.Tensor, sparse: torch.Tensor) -> Encoded:
         x = (rgb - self.mean) / self.std
-        z = sparse.clamp(0.0, self.profile.max_input_depth)
-        valid = (z > 0).to(z.dtype)
-        prior = densify(z, valid).clamp(self.profile.min_depth, self.profile.max_depth)
+        z, valid, prior = self.sparse_inputs(sparse)
         z_in = torch.cat([z / self.profile.max_input_depth, valid, prior / self.profile.max_depth], 1)
         d2 = self.dep2(z_in)
         d4 = self.dep4(d2)
         d8 = self.dep8(d4)
         return Encoded(self.img(x), d2, d4, d8, z_in)
-
-    def adapt(self, image_feature: torch.Tensor) -> torch.Tensor:
-        return self.adapter(image_feature)
 
     def proxy_feature(self, a: torch.Tensor, feats: Encoded) -> torch.Tensor:
         return self._fuse(a, feats)[1]
@@ -149,10 +184,6 @@ class EdgeDC(nn.Module):
             depth = self._propagate(depth, self.affinity(self.guide(a)), feats.z_in)
         return depth, f8
 
-    def forward(self, rgb: torch.Tensor, sparse: torch.Tensor) -> torch.Tensor:
-        feats = self.encode(rgb, sparse)
-        return self.decode(self.adapt(feats.image), feats)[0]
-
     # -- helpers -------------------------------------------------------------------------------------------
     def _fuse(self, a: torch.Tensor, feats: Encoded) -> tuple[torch.Tensor, torch.Tensor]:
         f4 = self.fuse4(torch.cat([a, feats.d4], 1))
@@ -162,23 +193,26 @@ class EdgeDC(nn.Module):
     def _propagate(self, depth: torch.Tensor, logits: torch.Tensor, z_in: torch.Tensor) -> torch.Tensor:
         """CSPN-style: each step every pixel becomes a convex blend of itself and its 8 neighbours at the step's
         dilation (weights: softmax of the affinity logits, neighbours outside the image get none), then the
-        measured pixels are put back. Shifts are a fixed one-hot convolution, so the ONNX gradient export
-        handles them like any other conv."""
+        measured pixels are put back. Neighbours are slices of a zero-padded map (Pad + Slice in ONNX; their
+        gradients are pads and slices, which the gradient export handles), 3× cheaper to train than a one-hot
+        convolution."""
         p = self.profile
         valid = z_in[:, 1:2]
         z = z_in[:, 0:1] * p.max_input_depth
         w = torch.softmax(logits, 1)  # B×9×H×W: 8 neighbours, then the pixel itself
-        inside = {}
+        weights: dict[int, list[torch.Tensor]] = {}
         for i in range(self.cfg.propagation):
             dil = self.cfg.dilations[i % len(self.cfg.dilations)]
-            if dil not in inside:  # which neighbours lie inside the image (constant for a given size)
-                wk = w[:, :8] * F.conv2d(torch.ones_like(depth), self.shifts, padding=dil, dilation=dil)
-                wk = torch.cat([wk, w[:, 8:]], 1)
-                inside[dil] = wk / wk.sum(1, keepdim=True)
-            wd = inside[dil]
-            nb = F.conv2d(depth, self.shifts, padding=dil, dilation=dil)
-            depth = (wd[:, :8] * nb).sum(1, keepdim=True) + wd[:, 8:] * depth
-            depth = valid * z + (1 - valid) * depth
+            if dil not in weights:  # renormalised over the neighbours inside the image (constant per size)
+                inside = neighbours(torch.ones_like(depth), dil)
+                wk = [w[:, k:k + 1] * inside[k] for k in range(8)] + [w[:, 8:9]]
+                total = sum(wk)
+                weights[dil] = [x / total for x in wk]
+            wd = weights[dil]
+            blend = wd[8] * depth
+            for k, nb in enumerate(neighbours(depth, dil)):
+                blend = blend + wd[k] * nb
+            depth = valid * z + (1 - valid) * blend
         return depth.clamp(p.min_depth, p.max_depth)
 
     def decoder_modules(self) -> list[nn.Module]:
@@ -187,22 +221,13 @@ class EdgeDC(nn.Module):
                 self.up2, self.dec2, self.up1, self.out]
         return mods + ([self.guide, self.affinity] if self.cfg.propagation > 0 else [])
 
-    def decoder_batchnorms(self) -> dict[str, nn.BatchNorm2d]:
-        names = {id(m): n for n, m in self.named_modules()}
-        return {names[id(m)]: m for mod in self.decoder_modules() for m in mod.modules()
-                if isinstance(m, nn.BatchNorm2d)}
 
-    def null_image(self, like: torch.Tensor) -> torch.Tensor:
-        """The null image I0 of the paper: all zeros (black) in input space."""
-        return torch.zeros_like(like)
-
-
-def neighbour_kernels() -> torch.Tensor:
-    """8×1×3×3 one-hot kernels: output channel k holds the k-th neighbour of each pixel (zero outside)."""
-    k = torch.zeros(8, 1, 3, 3)
-    for i, (dy, dx) in enumerate((dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if (dy, dx) != (0, 0)):
-        k[i, 0, 1 + dy, 1 + dx] = 1.0
-    return k
+def neighbours(x: torch.Tensor, dil: int) -> list[torch.Tensor]:
+    """The 8 neighbours of every pixel at distance `dil` (zero outside the image), as 8 maps of x's shape."""
+    h, w = x.shape[-2:]
+    pad = F.pad(x, (dil, dil, dil, dil))
+    return [pad[..., dil + dy * dil:dil + dy * dil + h, dil + dx * dil:dil + dx * dil + w]
+            for dy in (-1, 0, 1) for dx in (-1, 0, 1) if (dy, dx) != (0, 0)]
 
 
 def densify(z: torch.Tensor, valid: torch.Tensor, grow_steps: int = 8, levels: int = 5) -> torch.Tensor:
@@ -245,8 +270,9 @@ def resize_like(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     return F.interpolate(x, size=size, mode="nearest")
 
 
-def save_model(model: EdgeDC, heads: nn.Module | None, out_dir: str | Path, extra_files: dict | None = None) -> None:
-    """Weights in safetensors, config as JSON, written atomically."""
+def save_model(model: ContractNet, heads: nn.Module | None, out_dir: str | Path,
+               extra_files: dict | None = None) -> None:
+    """Weights in safetensors, config as JSON (with the architecture), written atomically."""
     from safetensors.torch import save_file
 
     from adapters.atomic import atomic_path, atomic_write_text
@@ -263,12 +289,14 @@ def save_model(model: EdgeDC, heads: nn.Module | None, out_dir: str | Path, extr
         atomic_write_text(out / name, text)
 
 
-def load_model(model_dir: str | Path) -> tuple[EdgeDC, nn.Module | None]:
-    """Load `model.safetensors`, `config.json` and, when present, `proxy_heads.safetensors`."""
+def load_model(model_dir: str | Path, arch: str | None = None) -> tuple[ContractNet, nn.Module | None]:
+    """Load `model.safetensors`, `config.json` and, when present, `proxy_heads.safetensors`. The network class
+    comes from the config's `arch`; `arch` (a command's --arch) must agree with it."""
     from safetensors.torch import load_file
 
     from adapters.errors import KitError
 
+    from .archs import build_network
     from .proxy import ProxyHeads
 
     d = Path(model_dir)
@@ -280,14 +308,20 @@ def load_model(model_dir: str | Path) -> tuple[EdgeDC, nn.Module | None]:
         cfg = ModelConfig.from_json((d / "config.json").read_text())
     except (json.JSONDecodeError, TypeError) as exc:
         raise KitError(f"{d / 'config.json'}: not a model config ({exc})") from None
-    model = EdgeDC(cfg)
+    if arch is not None and arch != cfg.arch:
+        raise KitError(f"{d / 'config.json'}: the model is arch '{cfg.arch}', not --arch {arch}")
+    model = build_network(cfg, where=str(d / "config.json"))
     try:
         model.load_state_dict(load_file(str(d / "model.safetensors")))
     except (RuntimeError, OSError) as exc:
         raise KitError(f"{d / 'model.safetensors'}: does not match config.json ({str(exc).splitlines()[0]})") from None
     heads = None
     if (d / "proxy_heads.safetensors").is_file():
-        heads = ProxyHeads(2 * cfg.width, cfg.proxy_hidden, cfg.proxy_out, cfg.tau)
-        heads.load_state_dict(load_file(str(d / "proxy_heads.safetensors")))
+        heads = ProxyHeads(model.proxy_channels, cfg.proxy_hidden, cfg.proxy_out, cfg.tau)
+        try:
+            heads.load_state_dict(load_file(str(d / "proxy_heads.safetensors")))
+        except (RuntimeError, OSError) as exc:
+            raise KitError(f"{d / 'proxy_heads.safetensors'}: does not match config.json "
+                           f"({str(exc).splitlines()[0]})") from None
     model.eval()
     return model, heads

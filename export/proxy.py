@@ -2,7 +2,8 @@
 
 Each is Linear → BatchNorm1d → ReLU → Linear over per-pixel vectors of the proxy feature map (B·h·w × C,
 no pooling). At test time the heads are frozen and in eval mode (their BatchNorm1d uses running statistics),
-so the proxy target is a fixed function of the adaptation layer's output."""
+so the proxy target is a fixed function of the adaptation layer's output. During stage b the target projector runs
+in train mode too: its BatchNorm1d collects its own statistics (of real-image features)."""
 from __future__ import annotations
 
 import copy
@@ -40,8 +41,8 @@ class ProxyHeads(nn.Module):
 
     @torch.no_grad()
     def update_target(self) -> None:
-        """EMA: ψ' ← τ·ψ' + (1 − τ)·ψ (buffers, i.e. BN running statistics, are copied)."""
+        """EMA of the weights: ψ' ← τ·ψ' + (1 − τ)·ψ. Buffers are not copied: the target projector keeps its own
+        BatchNorm running statistics, of the real-image features it sees (the online projector sees null-image
+        features, whose statistics differ)."""
         for pt, p in zip(self.target_projector.parameters(), self.projector.parameters()):
             pt.mul_(self.tau).add_(p.detach(), alpha=1.0 - self.tau)
-        for bt, b in zip(self.target_projector.buffers(), self.projector.buffers()):
-            bt.copy_(b)

@@ -18,9 +18,11 @@ from adapters.errors import KitError
 from edge_runtime.metrics import depth_metrics, mean_metrics
 from edge_runtime.statefile import load_optimizer_tensors, load_state, optimizer_tensors, save_state
 
+from .archs import build_network
 from .losses import loss_proxy, supervised_loss
-from .model import EdgeDC, ModelConfig, save_model, to_tensors
+from .model import ContractNet, ModelConfig, save_model, to_tensors
 from .proxy import ProxyHeads
+from .train_augment import SparseAugment, photometric
 
 REPO = Path(__file__).resolve().parents[1]
 REAL_DATA = Path(os.environ.get("PROXYTTA_REAL_DATA", REPO.parent / "shared" / "data" / "real"))
@@ -47,16 +49,37 @@ class TrainPreset:
     stage_b: StageConfig = field(default_factory=lambda: StageConfig(2, 150, 1e-3))
     model: dict[str, Any] = field(default_factory=dict)
     seed: int = 0
+    augment: bool = False  # photometric + per-sample sparse density/pattern augmentation (SparseAugment)
 
+
+# the real target streams (tum_fr1_rpy_late, tum_fr1_desk, NYU) are never trained on
+# every sample draws its own sparse points (SparseAugment), so the bank's own sparse maps are unused: the cheapest
+_H1 = "sparse=uniform:0.001"
+SOURCE_TRAIN = [f"synthetic:indoor?frames=1600&seed=1&size=240x320&{_H1}",
+                f"7scenes:{{real}}/sevenscenes_redkitchen?frames=0:450&size=240x320&{_H1}",
+                f"graspnet:{{real}}/realsense_d435?size=240x320&{_H1}"]
+SOURCE_VAL = ["synthetic:indoor?frames=24&seed=99&size=240x320&sparse=harris",
+              "7scenes:{real}/sevenscenes_redkitchen?frames=460:500:4&size=240x320&sparse=harris"]
+GUIDED = {"propagation": 6}
 
 PRESETS: dict[str, TrainPreset] = {
-    "default": TrainPreset(
-        "default",
+    # EdgeDC with image-guided propagation, photometric and sparse-pattern augmentation (the shipped default)
+    "default": TrainPreset("default", train=SOURCE_TRAIN, val=SOURCE_VAL, batch=8,
+                           stage0=StageConfig(8, 230, 2e-3), stage_a=StageConfig(1, 100, 1e-3),
+                           stage_b=StageConfig(2, 100, 1e-3), model=GUIDED, augment=True),
+    # the same recipe in a few minutes: checks that the image matters before a long run
+    "smoke": TrainPreset("smoke", train=[f"synthetic:indoor?frames=300&seed=1&size=240x320&{_H1}",
+                                         f"7scenes:{{real}}/sevenscenes_redkitchen?frames=0:450:3&size=240x320&{_H1}"],
+                         val=["synthetic:indoor?frames=16&seed=99&size=240x320&sparse=harris",
+                              "7scenes:{real}/sevenscenes_redkitchen?frames=460:500:8&size=240x320&sparse=harris"],
+                         batch=8, stage0=StageConfig(2, 60, 2e-3), stage_a=StageConfig(1, 10, 1e-3),
+                         stage_b=StageConfig(1, 20, 1e-3), model=GUIDED, augment=True),
+    # the previous default (EdgeDC without propagation, harris 0.5 % only, density dropout), for comparison
+    "edgedc-plain": TrainPreset(
+        "edgedc-plain",
         train=["synthetic:indoor?frames=1600&seed=1&size=240x320&sparse=harris",
                "7scenes:{real}/sevenscenes_redkitchen?frames=0:450:2&size=240x320&sparse=harris"],
-        val=["synthetic:indoor?frames=48&seed=99&size=240x320&sparse=harris",
-             "7scenes:{real}/sevenscenes_redkitchen?frames=460:500:4&size=240x320&sparse=harris"],
-    ),
+        val=SOURCE_VAL),
     # for tests and smoke runs: seconds, not minutes
     "tiny": TrainPreset(
         "tiny", size=(48, 64), crop=None, batch=4,
@@ -82,11 +105,22 @@ def _load_frames(uri: str, indices: list[int]) -> list[tuple[np.ndarray, np.ndar
     return [(f.rgb, f.sparse, f.gt) for f in (src[i] for i in indices)]
 
 
+def _cache_file(cache_dir: str | Path | None, uri: str) -> Path | None:
+    import hashlib
+
+    if cache_dir is None:
+        return None
+    return Path(cache_dir) / f"{hashlib.sha256(uri.encode()).hexdigest()[:20]}.safetensors"
+
+
 class FrameBank:
     """Source frames held in memory as uint8 RGB / float32 sparse and gt (a few hundred MB at 240×320),
     read (and sparse-sampled) in parallel worker processes."""
 
-    def __init__(self, uris: list[str], progress: bool = True, workers: int | None = None):
+    def __init__(self, uris: list[str], progress: bool = True, workers: int | None = None,
+                 cache_dir: str | Path | None = None):
+        """`cache_dir`: keep each source's frames there (safetensors, one file per URI), so a resumed training
+        run does not render and sparse-sample them again (minutes for a few thousand frames on 2 cores)."""
         from concurrent.futures import ProcessPoolExecutor
 
         from tqdm import tqdm
@@ -99,6 +133,12 @@ class FrameBank:
             resolved = resolve_uri(uri)
             if resolved is None:
                 continue
+            cache = _cache_file(cache_dir, resolved)
+            if cache is not None and cache.is_file():
+                self._add_cached(cache)
+                self.used.append(resolved)
+                continue
+            first = len(self.rgb)
             n = len(open_source(resolved))
             self.used.append(resolved)
             chunks = [list(range(i, min(i + 16, n))) for i in range(0, n, 16)]
@@ -111,8 +151,28 @@ class FrameBank:
                 for c in chunks:
                     self._add(_load_frames(resolved, c), bar)
             bar.close()
+            if cache is not None:
+                self._save_cached(cache, first)
         if not self.rgb:
             raise KitError(f"no training frames from {uris}")
+
+    def _save_cached(self, path: Path, first: int) -> None:
+        from safetensors.numpy import save_file
+
+        from adapters.atomic import atomic_path
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(path) as tmp:
+            save_file({"rgb": np.stack(self.rgb[first:]), "sparse": np.stack(self.sparse[first:]),
+                       "gt": np.stack(self.gt[first:])}, str(tmp))
+
+    def _add_cached(self, path: Path) -> None:
+        from safetensors.numpy import load_file
+
+        t = load_file(str(path))
+        self.rgb.extend(t["rgb"])
+        self.sparse.extend(t["sparse"])
+        self.gt.extend(t["gt"])
 
     def _add(self, frames, bar) -> None:
         for rgb, sp, gt in frames:
@@ -126,8 +186,10 @@ class FrameBank:
     def __len__(self) -> int:
         return len(self.rgb)
 
-    def batch(self, rng: np.random.Generator, n: int, crop: tuple[int, int] | None,
-              drop: float = 0.3) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def batch(self, rng: np.random.Generator, n: int, crop: tuple[int, int] | None, drop: float = 0.3,
+              sparse_aug: "SparseAugment | None" = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """A random batch of (optionally cropped, flipped) frames. Without `sparse_aug` the stored sparse map loses
+        a random share (up to `drop`) of its points; with it, each sample gets its own density and pattern."""
         idx = rng.integers(0, len(self), n)
         rgbs, sps, gts = [], [], []
         for i in idx:
@@ -139,7 +201,10 @@ class FrameBank:
                 rgb, sp, gt = rgb[sl], sp[sl], gt[sl]
             if rng.random() < 0.5:
                 rgb, sp, gt = rgb[:, ::-1], sp[:, ::-1], gt[:, ::-1]
-            sp = sp * (rng.random(sp.shape) >= rng.uniform(0, drop))  # density augmentation
+            if sparse_aug is not None:
+                sp = sparse_aug(rgb, gt, rng)
+            else:
+                sp = sp * (rng.random(sp.shape) >= rng.uniform(0, drop))  # density augmentation
             rgbs.append(rgb)
             sps.append(sp)
             gts.append(gt)
@@ -148,7 +213,7 @@ class FrameBank:
 
 
 @torch.no_grad()
-def evaluate(model: EdgeDC, bank: FrameBank, image: str = "real", sparse: str = "real") -> dict[str, float]:
+def evaluate(model: ContractNet, bank: FrameBank, image: str = "real", sparse: str = "real") -> dict[str, float]:
     """Mean metrics over the bank; image/sparse = "null" gives the sensitivity study's (I0, z) and (I, z0)."""
     model.eval()
     p = model.profile
@@ -223,23 +288,33 @@ def train(preset: TrainPreset, out: str | Path, progress: bool = True) -> dict[s
             fh.flush()
             os.fsync(fh.fileno())
 
-    train_bank = FrameBank(preset.train, progress)
-    val_bank = FrameBank(preset.val, progress)
-    model = EdgeDC(ModelConfig(profile=preset.profile, **preset.model))
-    heads = ProxyHeads(2 * model.cfg.width, model.cfg.proxy_hidden, model.cfg.proxy_out, model.cfg.tau)
+    train_bank = FrameBank(preset.train, progress, cache_dir=out / "checkpoints" / "frames")
+    val_bank = FrameBank(preset.val, progress, cache_dir=out / "checkpoints" / "frames")
+    model = build_network(ModelConfig(profile=preset.profile, **preset.model), where=f"preset {preset.name}")
+    heads = ProxyHeads(model.proxy_channels, model.cfg.proxy_hidden, model.cfg.proxy_out, model.cfg.tau)
     rng = np.random.default_rng(preset.seed)
 
+    sparse_aug = SparseAugment() if preset.augment else None
+    gen = torch.Generator().manual_seed(preset.seed)
+
     def supervised_step(_: int) -> torch.Tensor:
-        rgb, sp, gt = train_bank.batch(rng, preset.batch, preset.crop)
+        rgb, sp, gt = train_bank.batch(rng, preset.batch, preset.crop, sparse_aug=sparse_aug)
+        if preset.augment:
+            rgb = photometric(rgb, gen)
         return supervised_loss(model(rgb, sp), gt)
+
+    def validate() -> dict[str, float]:
+        """Validation MAE/RMSE, and the MAE with the null image: the gap says how much the image is used."""
+        val = evaluate(model, val_bank)
+        val["null_image_mae_mm"] = evaluate(model, val_bank, image="null")["mae_mm"]
+        return val
 
     # stage 0: the backbone, with the adaptation layer bypassed (m_φ is inserted after pretraining)
     real_adapter = model.adapter
     model.adapter = torch.nn.Identity()
     model.train()
     backbone = [p for p in model.parameters()]
-    Stage("0", out, preset.stage0, log).run({"model": model}, backbone, supervised_step,
-                                            lambda: evaluate(model, val_bank), preset.seed)
+    Stage("0", out, preset.stage0, log).run({"model": model}, backbone, supervised_step, validate, preset.seed)
     model.adapter = real_adapter
 
     # stage a: only m_φ, the rest frozen (BatchNorm in eval mode)
@@ -248,50 +323,86 @@ def train(preset: TrainPreset, out: str | Path, progress: bool = True) -> dict[s
     model.adapter.requires_grad_(True)
     model.adapter.train()
     Stage("a", out, preset.stage_a, log).run({"model": model}, list(model.adapter.parameters()), supervised_step,
-                                             lambda: evaluate(model, val_bank), preset.seed)
+                                             validate, preset.seed)
     model.requires_grad_(False)
     model.eval()
 
-    # stage b: proxy heads, BYOL between the null-image and real-image features
-    def byol_step(_: int) -> torch.Tensor:
+    # stage b: proxy heads, BYOL between the null-image (online) and real-image (target) features. The target
+    # projector keeps its own BatchNorm statistics (it sees real-image features, the online projector null-image
+    # ones); its EMA rate follows BYOL's cosine schedule from τ0 to 1, with τ0 chosen so that the target moves
+    # well away from its initial weights over the steps actually run (their weight in it ends near e^-3).
+    steps_b = preset.stage_b.epochs * preset.stage_b.steps_per_epoch
+    tau0 = ema_base_rate(model.cfg.tau, steps_b)
+    target_init = [p.detach().clone() for p in heads.target_projector.parameters()]
+
+    def byol_step(i: int) -> torch.Tensor:
+        k = i - preset.seed * 1_000_003  # the step within the stage (Stage.run's numbering)
+        heads.tau = ema_rate(tau0, k, steps_b)
+        if k > 0:
+            heads.update_target()  # the EMA follows the previous optimiser step
         heads.train()
-        heads.target_projector.eval()
-        rgb, sp, _gt = train_bank.batch(rng, preset.batch, preset.crop)
+        rgb, sp, _gt = train_bank.batch(rng, preset.batch, preset.crop, sparse_aug=sparse_aug)
         with torch.no_grad():
             f = model.encode(rgb, sp)
             e = model.proxy_feature(model.adapt(f.image), f)
             f0 = model.encode(model.null_image(rgb), sp)
             e0 = model.proxy_feature(model.adapt(f0.image), f0)
             q = heads.target(e)
-        loss = loss_proxy(heads.online(e0), q)
-        return loss
-
-    def byol_validate() -> dict[str, float]:
-        heads.eval()
-        losses = []
-        with torch.no_grad():
-            for rgb, sp in zip(val_bank.rgb, val_bank.sparse):
-                x, z = to_tensors(rgb, sp)
-                f, f0 = model.encode(x, z), model.encode(model.null_image(x), z)
-                losses.append(float(loss_proxy(heads.online(model.proxy_feature(model.adapt(f0.image), f0)),
-                                               heads.target(model.proxy_feature(model.adapt(f.image), f)))))
-        return {"proxy_loss": float(np.mean(losses))}
+        return loss_proxy(heads.online(e0), q)
 
     params_b = list(heads.projector.parameters()) + list(heads.predictor.parameters())
-
-    def byol_step_with_ema(i: int) -> torch.Tensor:
-        heads.update_target()  # the EMA follows the previous optimiser step
-        return byol_step(i)
-
-    Stage("b", out, preset.stage_b, log).run({"heads": heads}, params_b, byol_step_with_ema, byol_validate, preset.seed)
+    Stage("b", out, preset.stage_b, log).run({"heads": heads}, params_b, byol_step,
+                                             lambda: {"proxy_loss": proxy_loss(model, heads, val_bank)}, preset.seed)
+    moved = target_movement(target_init, list(heads.target_projector.parameters()))
+    ema = {"tau0": tau0, "steps": steps_b, "init_weight_left": init_weight_left(tau0, steps_b), **moved}
     heads.eval()
     model.eval()
     val = evaluate(model, val_bank)
     figures = {"preset": asdict(preset), "train_frames": len(train_bank), "val_frames": len(val_bank),
                "sources_used": train_bank.used, "val_sources_used": val_bank.used,
-               "val": val, "proxy_val": byol_validate(), "train_seconds": round(time.time() - t_start, 1)}
+               "val": val, "val_null_image": evaluate(model, val_bank, image="null"),
+               "proxy_val": {"proxy_loss": proxy_loss(model, heads, val_bank)}, "target_ema": ema,
+               "train_seconds": round(time.time() - t_start, 1)}
     save_model(model, heads, out, {"train_summary.json": json.dumps(figures, indent=2)})
     return figures
+
+
+@torch.no_grad()
+def proxy_loss(model: ContractNet, heads: ProxyHeads, bank: FrameBank) -> float:
+    """The trained BYOL loss ℓproxy (2 − 2·cos, in [0, 4]) between the null-image prediction and the real-image
+    target, mean over the bank's frames: the figure the official code's proxy gate (off below 0.3) reads."""
+    heads.eval()
+    model.eval()
+    losses = []
+    for rgb, sp in zip(bank.rgb, bank.sparse):
+        x, z = to_tensors(rgb, sp)
+        f, f0 = model.encode(x, z), model.encode(model.null_image(x), z)
+        losses.append(float(loss_proxy(heads.online(model.proxy_feature(model.adapt(f0.image), f0)),
+                                       heads.target(model.proxy_feature(model.adapt(f.image), f)))))
+    return float(np.mean(losses))
+
+
+def ema_base_rate(tau: float, steps: int, moves: float = 3.0) -> float:
+    """The smaller of the configured τ and the τ0 for which the cosine schedule's Σ(1 − τ_k) = (1 − τ0)·steps/2
+    reaches `moves` (the initial weights then keep e^-moves of their share)."""
+    return min(tau, max(0.5, 1.0 - 2.0 * moves / max(1, steps)))
+
+
+def ema_rate(tau0: float, k: int, steps: int) -> float:
+    """BYOL: τ_k = 1 − (1 − τ0)·(cos(π·k/K) + 1)/2, from τ0 at the first step to 1 at the last."""
+    return 1.0 - (1.0 - tau0) * (math.cos(math.pi * min(k, steps) / max(1, steps)) + 1.0) / 2.0
+
+
+def init_weight_left(tau0: float, steps: int) -> float:
+    """The share of the initial target weights left after `steps` EMA updates (Π τ_k)."""
+    return float(np.prod([ema_rate(tau0, k, steps) for k in range(1, steps)]))
+
+
+def target_movement(before: list[torch.Tensor], after: list[torch.Tensor]) -> dict[str, float]:
+    """How far the EMA target projector moved: ‖ψ' − ψ'_init‖ / ‖ψ'_init‖ over all its parameters."""
+    diff = sum(float((a - b).pow(2).sum()) for a, b in zip(after, before))
+    norm = sum(float(b.pow(2).sum()) for b in before)
+    return {"target_rel_change": math.sqrt(diff / max(norm, 1e-12))}
 
 
 def get_preset(name: str, **overrides: Any) -> TrainPreset:

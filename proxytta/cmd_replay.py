@@ -22,6 +22,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backend", choices=("onnx", "torch"), default="onnx",
                    help="onnx: the edge engine (onnxruntime + torch layer); torch: the pure-torch reference")
     p.add_argument("--model", default=None, help=f"model folder for --backend torch (default {DEFAULT_MODEL})")
+    p.add_argument("--arch", default=None, help="--backend torch: the network the model folder must hold (edgedc, "
+                   "msgchn or package.module:Class; default: what its config.json says)")
     p.add_argument("--trials", type=int, default=3, help="trials (seeds of the sparse sampler), default %(default)s")
     p.add_argument("--frames", type=int, default=None, help="use at most N frames of the stream")
     p.add_argument("--corruptions", default=None, metavar="NAME:SEV,...",
@@ -69,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
     methods = [BASELINE_METHODS[n] if n in BASELINE_METHODS else next(resolved) for n in names]  # the user's order
     m = bundle.manifest
     model_dir = args.model or m.get("source_model") or DEFAULT_MODEL
-    network_factory = engine_factory(bundle, args) if args.backend == "onnx" else torch_factory(model_dir, args)
+    network_factory = engine_factory(bundle, args) if args.backend == "onnx" else torch_factory(model_dir, args, bundle)
 
     def factory(method, trial: int):
         return BaselineBackend(method.name) if method.name in BASELINE_METHODS else network_factory(method, trial)
