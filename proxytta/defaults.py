@@ -67,11 +67,16 @@ def engine_factory(bundle: Any, args: argparse.Namespace):
     return make
 
 
-def torch_factory(model_dir: str | Path, args: argparse.Namespace):
+def torch_factory(model_dir: str | Path, args: argparse.Namespace, bundle: Any = None):
+    """The torch reference for `replay --backend torch`; refuses a model that is not the one `bundle` was
+    exported from (other arch or weights, export/archs.check_matches_bundle)."""
+    from export.archs import check_matches_bundle
     from export.model import load_model
     from export.torch_backend import TorchBackend
 
-    model, heads = load_model(model_dir)
+    model, heads = load_model(model_dir, getattr(args, "arch", None))
+    if bundle is not None:
+        check_matches_bundle(model, bundle.manifest, str(model_dir), str(bundle.path))
 
     def make(method, trial: int):
         return TorchBackend(model, heads, method, seed=trial, mode=args.mode)
