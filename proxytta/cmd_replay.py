@@ -21,7 +21,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "the no-network fills of the sparse input nearest, linear; default %(default)s")
     p.add_argument("--backend", choices=("onnx", "torch"), default="onnx",
                    help="onnx: the edge engine (onnxruntime + torch layer); torch: the pure-torch reference")
-    p.add_argument("--model", default=None, help=f"model folder for --backend torch (default {DEFAULT_MODEL})")
+    p.add_argument("--model", default=None, help=f"model folder for --backend torch, and the source model of the "
+                   f"report's proxy-embedding figure (default: the bundle's source model, else {DEFAULT_MODEL})")
     p.add_argument("--arch", default=None, help="--backend torch: the network the model folder must hold (edgedc, "
                    "msgchn or package.module:Class; default: what its config.json says)")
     p.add_argument("--trials", type=int, default=3, help="trials (seeds of the sparse sampler), default %(default)s")
@@ -52,6 +53,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.trials < 1:
         raise KitError(f"--trials must be at least 1, got {args.trials}")
+    if args.frames is not None and args.frames < 1:
+        raise KitError(f"--frames must be at least 1, got {args.frames}")
     names = [n.strip() for n in args.methods.split(",") if n.strip()]
     corruptions = []
     if args.corruptions:
