@@ -20,6 +20,8 @@ from .frame import Frame, center_crop_to_aspect, resize_frame
 
 
 BASE_QUERY_KEYS = ("frames", "size", "sparse", "seed", "trial")  # what RecordedSource itself reads
+# accepted by every source, live or recorded: the common corruptions of the image / the sparse input
+COMMON_QUERY_KEYS = ("corrupt", "corrupt_sparse")
 
 
 class SourceError(KitError):
@@ -227,4 +229,5 @@ def open_source(uri: str | SourceURI, **query: Any) -> FrameSource:
     if parsed.scheme not in SCHEMES:
         raise SourceError(f"'{parsed.raw}': unknown scheme '{parsed.scheme}' (known: {', '.join(sorted(SCHEMES))})")
     module = importlib.import_module(SCHEMES[parsed.scheme])
-    return module.open_source(parsed)
+    # `corrupt=NAME:SEVERITY` (a COMMON key): the image shifts, whatever the source (adapters/corruptions.py)
+    return importlib.import_module("adapters.corruptions").with_corruption(module.open_source(parsed))

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 
 from ..frame import Frame
-from ..source import BASE_QUERY_KEYS, RecordedSource, SourceError, SourceURI
+from ..source import BASE_QUERY_KEYS, COMMON_QUERY_KEYS, RecordedSource, SourceError, SourceURI
 
 K_QUERY_KEYS = ("fx", "fy", "cx", "cy")
 
@@ -20,7 +20,7 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 def check_query(uri: SourceURI, extra: Sequence[str] = ()) -> None:
     """Reject unknown query keys, so a typo (`?camara=fr1`) is an error rather than silently ignored."""
-    known = set(BASE_QUERY_KEYS) | set(extra)
+    known = set(BASE_QUERY_KEYS) | set(COMMON_QUERY_KEYS) | set(extra)
     unknown = sorted(set(uri.query) - known)
     if unknown:
         raise SourceError(f"{uri.raw}: unknown query parameter(s) {', '.join(unknown)} "
