@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import hashlib
 import importlib
+import os
+import sys
 from typing import Any
 
 import torch
@@ -24,7 +26,7 @@ def network_class(arch: str, where: str = "--arch") -> type:
         raise KitError(f"{where}: unknown arch '{arch}' (known: {', '.join(ARCHS)}, or package.module:Class)")
     mod_name, _, cls_name = path.partition(":")
     try:
-        module = importlib.import_module(mod_name)
+        module = _import(mod_name)
     except ImportError as exc:
         raise KitError(f"{where}: arch '{arch}': cannot import module '{mod_name}' ({exc})") from None
     cls = getattr(module, cls_name, None)
@@ -34,6 +36,18 @@ def network_class(arch: str, where: str = "--arch") -> type:
     if missing:
         raise KitError(f"{where}: arch '{arch}' lacks {', '.join(missing)} (see docs/BRING_YOUR_OWN_NETWORK.md)")
     return cls
+
+
+def _import(name: str):
+    """Import a module; a package in the current directory counts too (the `proxytta` script's own sys.path
+    does not hold it, `python -m` does)."""
+    try:
+        return importlib.import_module(name)
+    except ModuleNotFoundError:
+        if os.getcwd() in sys.path:
+            raise
+        sys.path.append(os.getcwd())
+        return importlib.import_module(name)
 
 
 def build_network(cfg: Any, where: str = "--arch") -> torch.nn.Module:
@@ -56,7 +70,7 @@ def weights_sha256(model: torch.nn.Module) -> str:
     for name, t in sorted(model.state_dict().items()):
         t = t.detach().cpu().contiguous()
         h.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
-        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
     return h.hexdigest()
 
 

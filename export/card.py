@@ -12,11 +12,12 @@ import torch
 from edge_runtime.baselines import nearest_fill
 from edge_runtime.metrics import depth_metrics, mean_metrics
 
-from .model import EdgeDC, count_parameters
-from .train import REAL_DATA, FrameBank, evaluate
+from .model import ContractNet, EdgeDC, ModelConfig, count_parameters
+from .train import REAL_DATA, FrameBank, evaluate, proxy_loss
 
 TARGETS = {
     "TUM fr1/desk": "tum:{real}/tum_fr1_desk?size=240x320&sparse=harris",
+    "TUM fr1/rpy (late)": "tum:{real}/tum_fr1_rpy_late?size=240x320&sparse=harris",
     "NYU v2 (3 test frames)": "nyu:{real}/nyu_v2/metric3d_nyu_demo?size=240x320&sparse=harris",
 }
 LICENSES = {
@@ -31,13 +32,13 @@ def baseline_metrics(bank: FrameBank, profile) -> dict[str, float]:
                          for sp, gt in zip(bank.sparse, bank.gt)])
 
 
-def sensitivity(model: EdgeDC, bank: FrameBank) -> dict[str, dict[str, float]]:
+def sensitivity(model: ContractNet, bank: FrameBank) -> dict[str, dict[str, float]]:
     """The paper's study: (I, z), (I0, z), (I, z0)."""
     return {"(I,z)": evaluate(model, bank), "(I0,z)": evaluate(model, bank, image="null"),
             "(I,z0)": evaluate(model, bank, sparse="null")}
 
 
-def forward_ms(model: EdgeDC, h: int, w: int, threads: int = 2, repeats: int = 10) -> float:
+def forward_ms(model: ContractNet, h: int, w: int, threads: int = 2, repeats: int = 10) -> float:
     import time
 
     torch.set_num_threads(threads)
@@ -52,19 +53,29 @@ def forward_ms(model: EdgeDC, h: int, w: int, threads: int = 2, repeats: int = 1
     return float(np.median(times))
 
 
-def measure(model: EdgeDC, val_bank: FrameBank) -> dict[str, Any]:
+def measure(model: ContractNet, val_bank: FrameBank, heads: torch.nn.Module | None = None) -> dict[str, Any]:
+    """Every figure of the card: per data set the model, nearest fill, the sensitivity study and (with heads) the
+    trained proxy loss; parameters; the forward time beside the previous default's (plain EdgeDC, same run)."""
     p = model.profile
-    out: dict[str, Any] = {"source_val": {"model": evaluate(model, val_bank), "nearest_fill": baseline_metrics(val_bank, p),
-                                          "sensitivity": sensitivity(model, val_bank)}}
+
+    def figures(bank: FrameBank) -> dict[str, Any]:
+        res = {"model": evaluate(model, bank), "nearest_fill": baseline_metrics(bank, p),
+               "sensitivity": sensitivity(model, bank)}
+        if heads is not None:
+            res["proxy_loss"] = proxy_loss(model, heads, bank)
+        return res
+
+    out: dict[str, Any] = {"source_val": figures(val_bank)}
     for name, uri in TARGETS.items():
         if not REAL_DATA.is_dir():
             break
-        bank = FrameBank([uri], progress=False)
-        out[name] = {"model": evaluate(model, bank), "nearest_fill": baseline_metrics(bank, p),
-                     "sensitivity": sensitivity(model, bank)}
+        out[name] = figures(FrameBank([uri], progress=False))
     out["parameters"] = count_parameters(model)
     out["adapter_parameters"] = count_parameters(model.adapter)
-    out["forward_ms_240x320_2threads"] = forward_ms(model, 240, 320)
+    plain = EdgeDC(ModelConfig(profile=model.cfg.profile)).eval()
+    times = [(forward_ms(model, 240, 320), forward_ms(plain, 240, 320)) for _ in range(3)]  # interleaved
+    out["forward_ms_240x320_2threads"] = float(np.median([t[0] for t in times]))
+    out["forward_ms_plain_edgedc"] = float(np.median([t[1] for t in times]))
     return out
 
 
@@ -72,45 +83,90 @@ def _row(name: str, m: dict[str, float]) -> str:
     return f"| {name} | {m['mae_mm']:.1f} | {m['rmse_mm']:.1f} | {m['imae_1km']:.1f} | {m['irmse_1km']:.1f} |"
 
 
-def write_card(out_dir: Path, command: str, summary: dict[str, Any], figures: dict[str, Any]) -> str:
+def _gain(res: dict[str, Any]) -> float:
+    """How much better than nearest fill the model is, as a fraction of nearest fill's MAE."""
+    return 1.0 - res["model"]["mae_mm"] / res["nearest_fill"]["mae_mm"]
+
+
+def _image_gap(res: dict[str, Any]) -> float:
+    """How much worse the null image makes it: (I0,z) / (I,z) − 1."""
+    s = res["sensitivity"]
+    return s["(I0,z)"]["mae_mm"] / s["(I,z)"]["mae_mm"] - 1.0
+
+
+# the issue's targets: data set → (least gain over nearest fill, least null-image gap); None = not asked
+TARGET_GOALS = {"source_val": (None, 0.10), "TUM fr1/desk": (0.30, 0.10), "TUM fr1/rpy (late)": (0.30, 0.10),
+                "NYU v2 (3 test frames)": (0.25, None)}
+
+
+def write_card(out_dir: Path, command: str, summary: dict[str, Any], figures: dict[str, Any],
+               arch_name: str = "EdgeDC", minutes: float | None = None) -> str:
     pre = summary["preset"]
+    minutes = summary["train_seconds"] / 60 if minutes is None else minutes
     lines = [f"# Model card: {out_dir.name}", "",
-             f"EdgeDC, the kit's reference depth-completion backbone ({figures['parameters']:,} parameters, "
-             f"adaptation layer {figures['adapter_parameters']:,}), profile `{pre['profile']}`.", "",
+             f"{arch_name} ({figures['parameters']:,} parameters, adaptation layer {figures['adapter_parameters']:,}), "
+             f"profile `{pre['profile']}`, config {json.dumps(pre['model'])}.", "",
              "## How it was made", "", f"    {command}", "",
              f"Seed {pre['seed']}, {summary['train_frames']} training frames, {summary['val_frames']} validation frames, "
-             f"{summary['train_seconds'] / 60:.1f} min on this machine ({platform.processor() or platform.machine()}, "
-             f"{torch.get_num_threads()} threads). Stage 0 {pre['stage0']['epochs']}×{pre['stage0']['steps_per_epoch']} steps, "
+             f"{minutes:.1f} min on this machine ({platform.processor() or platform.machine()}, 2 cores shared with "
+             f"other work, 1 training thread). Stage 0 {pre['stage0']['epochs']}×{pre['stage0']['steps_per_epoch']} steps, "
              f"stage a {pre['stage_a']['epochs']}×{pre['stage_a']['steps_per_epoch']}, "
              f"stage b {pre['stage_b']['epochs']}×{pre['stage_b']['steps_per_epoch']}, batch {pre['batch']}, "
-             f"crops {pre['crop']}.", "",
-             "## Data", ""]
+             f"crops {pre['crop']}, augmentation {'on' if pre.get('augment') else 'off'}"
+             f"{' (photometric; sparse density 0.05–1 % per sample, harris / uniform / lines / holes)' if pre.get('augment') else ''}.",
+             "", "## Data", ""]
     for uri in summary["sources_used"]:
         scheme = uri.split(":", 1)[0]
         lines.append(f"- `{uri}` — {LICENSES.get(scheme, '')}")
-    lines += ["", "Targets (never trained on): TUM fr1/desk and NYU v2, sparse input sampled from the dense depth "
-              "with `harris` (0.5 % of pixels), evaluated on 0.2–5 m.", "",
+    lines += ["", "Targets (never trained on): TUM fr1/desk, TUM fr1/rpy (late part) and NYU v2, sparse input sampled "
+              "from the dense depth with `harris` (0.5 % of pixels), 240×320, evaluated on 0.2–5 m.", "",
               "## Figures (no adaptation), mm and 1/km", "",
               "| data / method | MAE | RMSE | iMAE | iRMSE |", "|---|---|---|---|---|"]
     for data, res in figures.items():
         if not isinstance(res, dict) or "model" not in res:
             continue
-        lines.append(_row(f"{data}: EdgeDC", res["model"]))
+        lines.append(_row(f"{data}: {arch_name}", res["model"]))
         lines.append(_row(f"{data}: nearest-neighbour fill", res["nearest_fill"]))
     lines += ["", "## Sensitivity study (MAE mm): image vs null image, sparse vs none", "",
-              "| data | (I,z) | (I0,z) | (I,z0) |", "|---|---|---|---|"]
+              "| data | (I,z) | (I0,z) | (I,z0) | (I0,z) vs (I,z) |", "|---|---|---|---|---|"]
     for data, res in figures.items():
         if isinstance(res, dict) and "sensitivity" in res:
             s = res["sensitivity"]
-            lines.append(f"| {data} | {s['(I,z)']['mae_mm']:.1f} | {s['(I0,z)']['mae_mm']:.1f} | {s['(I,z0)']['mae_mm']:.1f} |")
-    lines += ["", f"Forward pass at 240×320, batch 1, 2 threads (torch, eager): "
-              f"{figures['forward_ms_240x320_2threads']:.1f} ms (median of 10).", "",
-              "Reproduce the figures: `proxytta train --preset "
-              f"{pre['name']} --out {out_dir}` (resumes from checkpoints), `proxytta sensitivity --model {out_dir} "
-              "--data URI`.", ""]
+            lines.append(f"| {data} | {s['(I,z)']['mae_mm']:.1f} | {s['(I0,z)']['mae_mm']:.1f} | "
+                         f"{s['(I,z0)']['mae_mm']:.1f} | {100 * _image_gap(res):+.1f} % |")
+    lines += ["", "## Targets (issue 14), measured", "", "| data | better than nearest fill | goal | "
+              "null image worse by | goal |", "|---|---|---|---|---|"]
+    for data, (gain_goal, gap_goal) in TARGET_GOALS.items():
+        res = figures.get(data)
+        if not isinstance(res, dict):
+            continue
+        g, gap = _gain(res), _image_gap(res)
+        lines.append(f"| {data} | {100 * g:.1f} % | {_goal(g, gain_goal)} | {100 * gap:+.1f} % | {_goal(gap, gap_goal)} |")
+    fwd, plain = figures["forward_ms_240x320_2threads"], figures.get("forward_ms_plain_edgedc")
+    lines += ["", f"Forward pass at 240×320, batch 1, 2 threads (torch, eager): {fwd:.1f} ms"
+              + (f", the previous default (plain EdgeDC) {plain:.1f} ms in the same run: {fwd / plain:.2f}× "
+                 f"(goal ≤ 2×: {'met' if fwd <= 2 * plain else 'not met'})" if plain else "") + "."]
+    if any(isinstance(r, dict) and "proxy_loss" in r for r in figures.values()):
+        lines += ["", "## Proxy heads (stage b)", "", "Trained BYOL loss ℓproxy = 2 − 2·cos (range 0–4) between the "
+                  "null-image prediction and the real-image target; the official code switches ℓproxy off below 0.3:",
+                  "", "| data | ℓproxy |", "|---|---|"]
+        lines += [f"| {d} | {r['proxy_loss']:.3f} |" for d, r in figures.items() if isinstance(r, dict) and "proxy_loss" in r]
+        ema = summary.get("target_ema")
+        if ema:
+            lines += ["", f"Target projector: its own BatchNorm statistics; EMA τ from {ema['tau0']:.4f} to 1 (cosine) "
+                      f"over {ema['steps']} steps, so {100 * ema['init_weight_left']:.1f} % of the initial weights' share "
+                      f"is left; it moved ‖ψ′ − ψ′₀‖ / ‖ψ′₀‖ = {ema['target_rel_change']:.2f} from its initialisation."]
+    lines += ["", "Reproduce: the command above (it resumes from checkpoints), then "
+              f"`proxytta sensitivity --model {out_dir} --data URI` for any row.", ""]
     text = "\n".join(lines)
     from adapters.atomic import atomic_write_text
 
     atomic_write_text(out_dir / "MODEL_CARD.md", text)
     atomic_write_text(out_dir / "metrics.json", json.dumps(figures, indent=2))
     return text
+
+
+def _goal(value: float, goal: float | None) -> str:
+    if goal is None:
+        return "—"
+    return f"≥ {100 * goal:.0f} %: {'met' if value >= goal else 'not met'}"

@@ -37,11 +37,11 @@ def run(args: argparse.Namespace) -> int:
     print(f"trained in {summary['train_seconds'] / 60:.1f} min; source validation MAE {summary['val']['mae_mm']:.1f} mm, "
           f"RMSE {summary['val']['rmse_mm']:.1f} mm")
     if not args.no_card:
-        model, _ = load_model(out)
-        figures = measure(model, FrameBank(preset.val, progress=False))
+        model, heads = load_model(out)
+        figures = measure(model, FrameBank(preset.val, progress=False), heads)
         command = "proxytta " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[0].endswith("proxytta") \
             else f"proxytta train --preset {args.preset} --out {args.out}"
-        print(write_card(out, command, summary, figures))
+        print(write_card(out, command, summary, figures, arch_name=type(model).__name__))
     print(f"next: proxytta export --model {out} --height {preset.size[0]} --width {preset.size[1]} "
           f"--out bundles/{out.name}")
     return 0

@@ -74,6 +74,14 @@ PRESETS: dict[str, TrainPreset] = {
                               "7scenes:{real}/sevenscenes_redkitchen?frames=460:500:8&size=240x320&sparse=harris"],
                          batch=8, stage0=StageConfig(2, 60, 2e-3), stage_a=StageConfig(1, 10, 1e-3),
                          stage_b=StageConfig(1, 20, 1e-3), model=GUIDED, augment=True),
+    # MSG-CHN (export/msgchn.py), the paper's lightest backbone, on the same data and augmentation: a short run
+    "msgchn": TrainPreset("msgchn", train=SOURCE_TRAIN, val=SOURCE_VAL, batch=8,
+                          stage0=StageConfig(3, 150, 2e-3), stage_a=StageConfig(1, 50, 1e-3),
+                          stage_b=StageConfig(1, 100, 1e-3), model={"arch": "msgchn", "width": 32}, augment=True),
+    # train in simulation, adapt on the robot: the default's recipe on the synthetic domain alone
+    "sim2real": TrainPreset("sim2real", train=SOURCE_TRAIN[:1], val=SOURCE_VAL[:1], batch=8,
+                            stage0=StageConfig(4, 200, 2e-3), stage_a=StageConfig(1, 100, 1e-3),
+                            stage_b=StageConfig(1, 100, 1e-3), model=GUIDED, augment=True),
     # the previous default (EdgeDC without propagation, harris 0.5 % only, density dropout), for comparison
     "edgedc-plain": TrainPreset(
         "edgedc-plain",
@@ -362,9 +370,15 @@ def train(preset: TrainPreset, out: str | Path, progress: bool = True) -> dict[s
                "sources_used": train_bank.used, "val_sources_used": val_bank.used,
                "val": val, "val_null_image": evaluate(model, val_bank, image="null"),
                "proxy_val": {"proxy_loss": proxy_loss(model, heads, val_bank)}, "target_ema": ema,
-               "train_seconds": round(time.time() - t_start, 1)}
+               "train_seconds": round(sum(r.get("seconds", 0.0) for r in _read_log(log_path)), 1),
+               "wall_seconds_this_run": round(time.time() - t_start, 1)}
     save_model(model, heads, out, {"train_summary.json": json.dumps(figures, indent=2)})
     return figures
+
+
+def _read_log(path: Path) -> list[dict]:
+    """The stages' epoch rows so far (a resumed run adds to them): their `seconds` sum to the training time."""
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.is_file() else []
 
 
 @torch.no_grad()

@@ -64,3 +64,42 @@ def test_two_layer_adapter_option():
     x, z = random_inputs()
     with torch.no_grad():
         assert model(x, z).shape == (1, 1, 48, 64)
+
+
+def test_propagation_keeps_measurements_and_uses_only_the_adapted_feature():
+    torch.manual_seed(0)
+    model = EdgeDC(ModelConfig(width=8, propagation=6)).eval()
+    torch.nn.init.normal_(model.affinity[0].weight, std=0.5)  # image-dependent affinities
+    x, z = random_inputs()
+    with torch.no_grad():
+        feats = model.encode(x, z)
+        a = model.adapt(feats.image)
+        d = model.decode(a, feats)[0]
+        measured = z > 0
+        assert torch.allclose(d[measured], z[measured])  # measurements are put back after every step
+        p = model.profile
+        assert d.min() >= p.min_depth and d.max() <= p.max_depth
+        # the affinities come from a alone: another adapted feature changes the propagated depth
+        d2 = model.decode(a + torch.randn_like(a), feats)[0]
+        assert (d2 - d).abs().max() > 1e-3
+    assert "guide.0.1" in model.decoder_batchnorms()  # the guidance head's BN is adapted with the decoder
+
+
+def test_msgchn_in_the_contract():
+    from export.archs import build_network
+
+    model = build_network(ModelConfig(arch="msgchn", width=8, extra={"channels": 8})).eval()
+    x, z = random_inputs()
+    with torch.no_grad():
+        feats = model.encode(x, z)
+        a = model.adapt(feats.image)
+        depth, proxy = model.decode(a, feats)
+        assert torch.equal(model(x, z), depth)
+        assert torch.equal(model.proxy_feature(a, feats), proxy)
+        other = model.encode(torch.rand_like(x), z)  # the image enters only through a
+        assert torch.equal(model.decode(a, other._replace(image=feats.image))[0], depth)
+    assert feats.image.shape[1:] == (8, 12, 16)  # the adaptation layer at 1/4
+    assert proxy.shape[1] == model.proxy_channels
+    p = model.profile
+    assert depth.shape == (1, 1, 48, 64) and depth.min() >= p.min_depth and depth.max() <= p.max_depth
+    assert count_parameters(model.adapter) == 8 * 8 * 9 + 8
