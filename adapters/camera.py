@@ -26,12 +26,13 @@ import numpy as np
 
 from .frame import Frame, center_crop_to_aspect, resize_frame, scale_intrinsics
 from .live import Backoff, LatestSlot, ReaderThread
-from .source import FrameSource, RecordedSource, SourceError, SourceURI
+from .source import BASE_QUERY_KEYS, FrameSource, RecordedSource, SourceError, SourceURI
 
 log = logging.getLogger(__name__)
 
 DEFAULT_HFOV_DEG = 60.0
 _MATRIX_KEYS = ("camera_matrix", "K", "cameraMatrix", "intrinsics")
+INTRINSICS_KEYS = ("calib", "fx", "fy", "cx", "cy")
 
 
 def _node_value(node: Any) -> Any:
@@ -142,6 +143,7 @@ class VideoFileSource(RecordedSource):
     """A recorded video read as a stream: sequential iteration skips (and counts) undecodable frames."""
 
     native_sparse = True  # camera frames carry no depth: their sparse map is zeros until paired
+    query_keys = BASE_QUERY_KEYS + INTRINSICS_KEYS + ("timeout",)  # timeout: shared with a paired sensor
     MAX_BAD_RUN = 10
 
     def __init__(self, uri: SourceURI):
@@ -194,6 +196,8 @@ class VideoFileSource(RecordedSource):
                 cap.set(cv2.CAP_PROP_POS_FRAMES, wanted.start)
                 pos = wanted.start
             for i in wanted:
+                if self.stopping:
+                    return
                 while pos < i:  # frames between steps are grabbed, not decoded
                     cap.grab()
                     pos += 1
@@ -228,6 +232,7 @@ class LiveCameraSource(FrameSource):
     """A live OpenCV camera read by a background thread; iteration always yields the newest frame."""
 
     live = True
+    query_keys = INTRINSICS_KEYS + ("size", "frames", "timeout", "capture", "fps")
     MAX_BAD_READS = 10  # failed reads in a row that count as a lost device
 
     def __init__(self, uri: SourceURI):
@@ -282,7 +287,9 @@ class LiveCameraSource(FrameSource):
                 f"(group 'video'){err}")
 
     def __iter__(self) -> Iterator[Frame]:
-        got = self._slot.get_newer(0, self.timeout)
+        got = self._slot.get_newer(0, self.timeout, self._stop_event)
+        if got is None and self.stopping:
+            return
         if got is None:
             self._reader.stop()
             raise SourceError(self._silence_message())
@@ -297,13 +304,21 @@ class LiveCameraSource(FrameSource):
             count += 1
             if self._limit is not None and count >= self._limit:
                 return
-            got = self._slot.get_newer(seq, self.timeout)
-            while got is None:  # the reader thread is reconnecting; keep waiting, but say so
+            got = self._slot.get_newer(seq, self.timeout, self._stop_event)
+            while got is None:  # the reader thread is reconnecting; keep waiting, but say so (until stopped)
+                if self.stopping:
+                    return
                 log.warning("%s: no frame for %g s (%s); still waiting", self.uri.raw, self.timeout,
                             self._reader.last_error or "no error reported")
-                got = self._slot.get_newer(seq, self.timeout)
+                got = self._slot.get_newer(seq, self.timeout, self._stop_event)
+
+    @property
+    def reconnects(self) -> int:
+        """Failed opens plus lost connections of the reader thread so far."""
+        return self._reader.failures
 
     def close(self) -> None:
+        self.stop()
         self._reader.stop()
 
 

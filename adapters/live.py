@@ -11,6 +11,17 @@ from typing import Any, Callable, Generic, TypeVar
 
 T = TypeVar("T")
 
+STOP_POLL_S = 0.1  # a wait that may be stopped wakes at least this often to look at its stop event
+
+
+def _wait(cond: threading.Condition, deadline: float, stop: threading.Event | None) -> bool:
+    """One wait on `cond` (held) until the deadline; False when the deadline passed or `stop` is set."""
+    left = deadline - time.monotonic()
+    if left <= 0 or (stop is not None and stop.is_set()):
+        return False
+    cond.wait(min(left, STOP_POLL_S) if stop is not None else left)
+    return True
+
 
 class Backoff:
     """Delays initial, initial·factor, … capped at `cap` seconds; `reset()` after a success."""
@@ -103,15 +114,14 @@ class LatestSlot(Generic[T]):
             self._seq += 1
             self._cond.notify_all()
 
-    def get_newer(self, seq: int, timeout: float) -> tuple[int, T] | None:
-        """The item if it is newer than `seq`, waiting at most `timeout` seconds; None when none came."""
+    def get_newer(self, seq: int, timeout: float, stop: threading.Event | None = None) -> tuple[int, T] | None:
+        """The item if it is newer than `seq`, waiting at most `timeout` seconds (less once `stop` is set);
+        None when none came."""
         deadline = time.monotonic() + timeout
         with self._cond:
             while self._seq <= seq:
-                left = deadline - time.monotonic()
-                if left <= 0:
+                if not _wait(self._cond, deadline, stop):
                     return None
-                self._cond.wait(left)
             return self._seq, self._item  # type: ignore[return-value]
 
 
@@ -157,13 +167,12 @@ class TimedBuffer(Generic[T]):
             best = min(cands, key=lambda j: abs(times[j] - t))
             return self._items[best]
 
-    def wait_for(self, count: int, timeout: float) -> bool:
-        """Wait until at least `count` items were ever appended; False if the timeout passed first."""
+    def wait_for(self, count: int, timeout: float, stop: threading.Event | None = None) -> bool:
+        """Wait until at least `count` items were ever appended; False if the timeout passed (or `stop` was
+        set) first."""
         deadline = time.monotonic() + timeout
         with self._cond:
             while self.total < count:
-                left = deadline - time.monotonic()
-                if left <= 0:
+                if not _wait(self._cond, deadline, stop):
                     return False
-                self._cond.wait(left)
             return True

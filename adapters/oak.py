@@ -15,6 +15,7 @@ clock serial scans are stamped with, so an OAK can be paired with a range sensor
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from datetime import timedelta
 from typing import Any, Callable, Iterator
@@ -92,8 +93,9 @@ def frame_from_group(group: Any, calib: Any, **kwargs: Any) -> Frame:
     return frame_from_messages(group["rgb"], group["depth"], calib, **kwargs)
 
 
-def find_device(device_id: str, timeout: float, raw: str) -> Any:
-    """The DeviceInfo of an attached OAK (any, or the one named by id / name / IP), polling up to `timeout`."""
+def find_device(device_id: str, timeout: float, raw: str, stop: threading.Event | None = None) -> Any:
+    """The DeviceInfo of an attached OAK (any, or the one named by id / name / IP), polling up to `timeout`
+    (None at once when `stop` is set)."""
     import depthai as dai
 
     deadline = time.monotonic() + timeout
@@ -106,7 +108,10 @@ def find_device(device_id: str, timeout: float, raw: str) -> Any:
                 return info
         if time.monotonic() >= deadline:
             break
-        time.sleep(0.2)
+        if stop is not None and stop.wait(0.2):
+            return None
+        if stop is None:
+            time.sleep(0.2)
     if device_id and seen:
         raise SourceError(f"{raw}: no OAK device '{device_id}' within {timeout:g} s (found: {', '.join(seen)})")
     raise SourceError(f"{raw}: no OAK device found within {timeout:g} s: check the USB cable (USB3 port), that "
@@ -146,6 +151,8 @@ def build_pipeline(device: Any, size: tuple[int, int], fps: float) -> tuple[Any,
 
 class OakSource(FrameSource):
     live = True
+    query_keys = ("size", "fps", "timeout", "seed", "sparse")
+    POLL_S = 0.2  # the output queue is read in slices this long, so a stop is seen promptly
 
     def __init__(self, uri: SourceURI):
         super().__init__(uri)
@@ -196,27 +203,42 @@ class OakSource(FrameSource):
     def _reconnect(self, why: str) -> None:
         """Lost device: back off and rebuild until it answers again (the runtime keeps its state meanwhile)."""
         self._disconnect()
-        while True:
+        while not self.stopping:
             delay = self._backoff.next()
             log.warning("%s: %s; reconnecting in %.1f s", self.uri.raw, why, delay)
-            time.sleep(delay)
+            if self._stop_event.wait(delay):
+                return
             try:
-                self._info = find_device(self.device_id, self.timeout, self.uri.raw)
+                info = find_device(self.device_id, self.timeout, self.uri.raw, self._stop_event)
+                if info is None:
+                    return
+                self._info = info
                 self._connect()
                 self._backoff.reset()
                 return
             except SourceError as exc:
                 why = str(exc)
 
+    def _next_group(self) -> Any:
+        """The next synced group, waiting up to `timeout` in short slices; None on timeout or stop."""
+        deadline = time.monotonic() + self.timeout
+        wait = timedelta(seconds=self.POLL_S)
+        while not self.stopping:
+            group = self._queue.get(wait)
+            if group is not None or time.monotonic() >= deadline:
+                return group
+        return None
+
     def __iter__(self) -> Iterator[Frame]:
-        wait = timedelta(seconds=self.timeout)
         delivered = False
-        while True:
+        while not self.stopping:
             try:
-                group = self._queue.get(wait)
+                group = self._next_group()
             except RuntimeError as exc:  # XLink error / device gone
                 self._reconnect(f"device lost ({exc})")
                 continue
+            if self.stopping:
+                return
             if group is None:
                 if not delivered:
                     raise SourceError(f"{self.uri.raw}: the OAK delivered no RGB+depth pair in {self.timeout:g} s "
@@ -231,6 +253,7 @@ class OakSource(FrameSource):
             yield frame
 
     def close(self) -> None:
+        self.stop()
         self._disconnect()
 
 

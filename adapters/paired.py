@@ -20,14 +20,14 @@ from __future__ import annotations
 import logging
 import time
 from typing import Any, Iterator
-from urllib.parse import parse_qsl, urlencode
+from urllib.parse import parse_qsl
 
 import numpy as np
 
 from .frame import Frame
 from .projection import load_extrinsics, project_scan
 from .serial_sensors import Scan, SerialRangeSource
-from .source import FrameSource, SourceError, SourceURI, open_source as open_any
+from .source import FrameSource, SourceError, SourceURI, encode_query, open_source as open_any
 
 log = logging.getLogger(__name__)
 
@@ -53,8 +53,8 @@ def split_uri(raw: str, **overrides: Any) -> tuple[str, str, dict[str, str]]:
     pairing = {k: v for k, v in query.items() if k in PAIRING_KEYS}
     camera = {k: v for k, v in query.items() if k not in SENSOR_KEYS | PAIRING_KEYS}
     if camera:
-        cam_part += ("&" if "?" in cam_part else "?") + urlencode(camera, safe="/:,")
-    serial_uri = f"serial:{port}" + (f"?{urlencode(sensor, safe='/:,')}" if sensor else "")
+        cam_part += ("&" if "?" in cam_part else "?") + encode_query(camera)
+    serial_uri = f"serial:{port}" + (f"?{encode_query(sensor)}" if sensor else "")
     return cam_part, serial_uri, pairing
 
 
@@ -85,14 +85,21 @@ class PairedSource(FrameSource):
             if len(recent) >= 2 and recent[-1] < t and now < wait_until:
                 period = float(np.median(np.diff(recent)))
                 expected = recent[-1] + period
-                if now - 0.25 * period < expected <= wait_until:
-                    buf.wait_for(seen + 1, wait_until - now)
+                if now - 0.25 * period < expected <= wait_until and not self.stopping:
+                    buf.wait_for(seen + 1, wait_until - now, self._stop_event)
                     continue
             return best if d_best <= self.tolerance else None
 
     def __iter__(self) -> Iterator[Frame]:
-        self.ranges.wait_first()  # a silent sensor fails here, clearly, within its timeout
+        try:
+            self.ranges.wait_first()  # a silent sensor fails here, clearly, within its timeout
+        except SourceError:
+            if self.stopping:
+                return
+            raise
         for frame in self.camera:
+            if self.stopping:
+                return
             host_t = float(frame.meta.get("host_t", frame.t))
             found = self._scan_for(host_t)
             meta = dict(frame.meta)
@@ -114,7 +121,13 @@ class PairedSource(FrameSource):
         info.update(uri=self.uri.raw, range_sensor=self.ranges.info())
         return info
 
+    def stop(self) -> None:
+        super().stop()
+        self.ranges.stop()
+        self.camera.stop()
+
     def close(self) -> None:
+        self.stop()
         self.ranges.close()
         self.camera.close()
 

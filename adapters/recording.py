@@ -17,18 +17,29 @@ step, so no measurement turns into "none". Other H×W meta arrays: uint8/uint16/
 in the JSON as {"__ndarray__": [...], "dtype", "shape"} and come back as arrays; values JSON cannot hold are
 dropped and named in "dropped_meta".
 
-Crash safety: every image is written to a temporary name, fsynced and renamed (adapters.atomic); only then is
-the frame's index line appended, flushed and fsynced. The reader ignores a trailing partial line and any
-index line whose files are missing, so a crash mid-recording leaves every completed frame readable.
+Crash safety: the index is the commit point. A frame's files are written under their final names, then, for
+a batch of frames (every COMMIT_EVERY frames or COMMIT_EVERY_S seconds, and on close), one durability barrier
+(syncfs of the recording's filesystem on Linux, else an fsync per file) makes them durable, and only then are the
+batch's index lines appended, flushed and fsynced: about two syncs per batch instead of 6-8 per frame (on
+SD/eMMC storage those ate the frame budget). A crash loses at most the last uncommitted batch; the reader
+ignores a trailing partial line, any index line whose files are missing, and files no index line names.
+`RecordingWriter(..., background=True)` writes on its own thread from a bounded queue: when the disk falls
+behind, frames are dropped and counted (`dropped`) instead of blocking the caller (a live adaptation loop);
+`block=True` waits instead (for `proxytta record`, where every frame counts).
 The frames come back with source = this folder's URI (the recorded source is meta["recorded_source"]) and
 their original index, t and K; native_sparse = True.
 """
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import io
 import json
+import logging
 import os
+import queue
 import re
+import threading
 import time
 import warnings
 from pathlib import Path
@@ -37,7 +48,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from .atomic import atomic_write_bytes, atomic_write_text
+from .atomic import atomic_write_text, fsync_dir
 from .frame import Frame
 from .readers.common import check_query, read_depth, read_raw, read_rgb, require_dir
 from .source import RecordedSource, SourceError, SourceURI
@@ -48,6 +59,11 @@ DEPTH_UNITS_PER_M = 800.0
 DEPTH_MAX_M = 65535 / DEPTH_UNITS_PER_M  # 81.91875 m
 SMALL_ARRAY = 4096  # meta arrays up to this many elements go into the JSON
 _KEY_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
+COMMIT_EVERY = 16  # frames per commit (durability barrier + index append) ...
+COMMIT_EVERY_S = 0.5  # ... or seconds since the last one, whichever comes first
+QUEUE_FRAMES = 8  # frames a background writer holds before it drops
+
+log = logging.getLogger(__name__)
 
 
 def encode_depth(depth: np.ndarray) -> tuple[np.ndarray, int]:
@@ -102,10 +118,28 @@ def _from_json(value: Any) -> Any:
     return value
 
 
-class RecordingWriter:
-    """Write Frames into a `folder:` recording; use as a context manager (`with RecordingWriter(...) as w`)."""
+def _syncfs_call():
+    """libc's syncfs (Linux): one call makes every file of a filesystem durable; None where there is none."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        return libc.syncfs
+    except (OSError, AttributeError):
+        return None
 
-    def __init__(self, path: str | Path, *, sensor_meta: dict[str, Any]):
+
+_SYNCFS = _syncfs_call()
+
+
+class RecordingWriter:
+    """Write Frames into a `folder:` recording; use as a context manager (`with RecordingWriter(...) as w`).
+
+    Frames are never modified after `write` (the kit treats them as immutable), so a background writer keeps
+    references, not copies. Counters: `count` frames stored, `committed` in the index, `dropped` (background
+    mode, queue full), `syncs` durability calls made (syncfs or fsync, the index's included)."""
+
+    def __init__(self, path: str | Path, *, sensor_meta: dict[str, Any], background: bool = False,
+                 block: bool = True, queue_frames: int = QUEUE_FRAMES, commit_every: int = COMMIT_EVERY,
+                 commit_every_s: float = COMMIT_EVERY_S):
         self.path = Path(path).expanduser()
         index = self.path / "index.jsonl"
         if index.is_file() and index.stat().st_size > 0:
@@ -117,41 +151,104 @@ class RecordingWriter:
             raise SourceError("sensor_meta must be JSON-serialisable (numbers, strings, lists, dicts)") from None
         for sub in ("rgb", "sparse", "gt"):
             (self.path / sub).mkdir(parents=True, exist_ok=True)
-        self.count = 0
+        self.count = self.committed = self.dropped = self.syncs = 0
         self.clipped = 0
+        self.error: str | None = None  # the background writer's failure, raised by the next write()
         self._warned = False
         self._created = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+        self._commit_every, self._commit_every_s = max(1, commit_every), commit_every_s
+        self._pending: list[tuple[str, list[Path]]] = []  # (index line, files) stored but not yet committed
+        self._last_commit = time.monotonic()
+        self._dirs: set[Path] = set()
         self._write_header()
         self._index = open(index, "a", encoding="utf-8")
+        self._block = block
+        self._queue: queue.Queue | None = None
+        self._thread: threading.Thread | None = None
+        if background:
+            self._queue = queue.Queue(maxsize=max(1, queue_frames))
+            self._thread = threading.Thread(target=self._run, name=f"recording {self.path.name}", daemon=True)
+            self._thread.start()
 
     def _write_header(self, **extra: Any) -> None:
         header = {"format": FORMAT, "version": VERSION, "depth_units_per_m": DEPTH_UNITS_PER_M,
                   "depth_max_m": DEPTH_MAX_M, "created": self._created, "sensor": self.sensor_meta, **extra}
         atomic_write_text(self.path / "recording.json", json.dumps(header, indent=1) + "\n")
 
-    def _put(self, rel: str, data: bytes) -> str:
-        atomic_write_bytes(self.path / rel, data)
-        return rel
-
-    def write(self, frame: Frame) -> None:
+    # -- the caller's side
+    def write(self, frame: Frame) -> bool:
+        """Store a frame (background: queue it). False when a background writer's queue was full and the frame
+        was dropped (counted in `dropped`)."""
         if self._index.closed:
             raise SourceError(f"recording '{self.path}' is closed")
+        if self.error:
+            raise SourceError(f"recording '{self.path}' failed: {self.error}")
         frame.validate()
+        if self._queue is None:
+            self._store(frame)
+            if self._commit_due():
+                self._commit()
+            return True
+        try:
+            self._queue.put(frame, block=self._block)
+        except queue.Full:
+            self.dropped += 1
+            if self.dropped == 1 or self.dropped % 100 == 0:
+                log.warning("recording '%s': the disk falls behind; %d frame(s) dropped so far", self.path,
+                            self.dropped)
+            return False
+        return True
+
+    # -- the writer's side
+    def _run(self) -> None:
+        assert self._queue is not None
+        while True:
+            try:
+                item = self._queue.get(timeout=self._commit_every_s)
+            except queue.Empty:
+                item = None
+            try:
+                if item is _CLOSE:
+                    self._commit()
+                    return
+                if item is not None:
+                    self._store(item)
+                if self._pending and (item is None or self._commit_due()):
+                    self._commit()
+            except Exception as exc:  # disk full, folder gone: the caller hears of it at its next write()
+                self.error = f"{type(exc).__name__}: {exc}"
+                log.error("recording '%s': %s; recording stopped", self.path, self.error)
+                return
+
+    def _commit_due(self) -> bool:
+        return len(self._pending) >= self._commit_every or \
+            time.monotonic() - self._last_commit >= self._commit_every_s
+
+    def _put(self, rel: str, data: bytes, files: list[Path]) -> str:
+        target = self.path / rel
+        with open(target, "wb") as fh:  # under its final name: only the index line makes it part of the recording
+            fh.write(data)
+        files.append(target)
+        self._dirs.add(target.parent)
+        return rel
+
+    def _store(self, frame: Frame) -> None:
         n, name = self.count, f"{self.count:06d}.png"
+        files: list[Path] = []
         sparse, clipped = encode_depth(frame.sparse)
         rec: dict[str, Any] = {"n": n, "index": int(frame.index), "t": float(frame.t), "source": frame.source,
                                "height": frame.height, "width": frame.width, "K": frame.K.tolist(),
-                               "rgb": self._put(f"rgb/{name}", _png(cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))),
-                               "sparse": self._put(f"sparse/{name}", _png(sparse)), "gt": None}
+                               "rgb": self._put(f"rgb/{name}", _png(cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR)), files),
+                               "sparse": self._put(f"sparse/{name}", _png(sparse), files), "gt": None}
         if frame.gt is not None:
             gt, c = encode_depth(frame.gt)
             clipped += c
-            rec["gt"] = self._put(f"gt/{name}", _png(gt))
+            rec["gt"] = self._put(f"gt/{name}", _png(gt), files)
         extra, meta, dropped = {}, {}, []
         for key, val in frame.meta.items():
             dense = isinstance(val, np.ndarray) and val.shape == frame.sparse.shape
             if dense and _KEY_RE.match(str(key)):
-                extra[key], c = self._put_array(str(key), n, val)
+                extra[key], c = self._put_array(str(key), n, val, files)
                 clipped += c
                 continue
             try:
@@ -159,35 +256,86 @@ class RecordingWriter:
             except _NotJSON:
                 dropped.append(str(key))
         rec.update(extra=extra, meta=meta, clipped=clipped, dropped_meta=dropped)
-        line = json.dumps(rec)
-        self._index.write(line + "\n")  # only now, with every file in place, does the frame count
-        self._index.flush()
-        os.fsync(self._index.fileno())
+        self._pending.append((json.dumps(rec), files))
         self.count += 1
         if clipped:
             self.clipped += clipped
             if not self._warned:
                 warnings.warn(f"recording '{self.path}': frame {frame.index}: {clipped} depth pixels beyond "
-                              f"{DEPTH_MAX_M:.2f} m clipped to it (the total is reported on close)", stacklevel=2)
+                              f"{DEPTH_MAX_M:.2f} m clipped to it (the total is reported on close)", stacklevel=3)
                 self._warned = True
 
-    def _put_array(self, key: str, n: int, val: np.ndarray) -> tuple[dict[str, str], int]:
+    def _commit(self) -> None:
+        """Make the pending frames' files durable, then append their index lines: the commit point."""
+        self._last_commit = time.monotonic()
+        if not self._pending:
+            return
+        self._sync([f for _, files in self._pending for f in files])
+        self._index.write("".join(line + "\n" for line, _ in self._pending))
+        self._index.flush()
+        os.fsync(self._index.fileno())
+        self.syncs += 1
+        self.committed += len(self._pending)
+        self._pending = []
+
+    def _sync(self, files: list[Path]) -> None:
+        if _SYNCFS is not None:
+            fd = os.open(self.path, os.O_RDONLY)
+            try:
+                if _SYNCFS(fd) == 0:
+                    self.syncs += 1
+                    return
+            finally:
+                os.close(fd)
+        for f in files:  # no syncfs: each file, then the folders that gained entries
+            fd = os.open(f, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+            self.syncs += 1
+        for d in self._dirs:
+            fsync_dir(d)
+            self.syncs += 1
+        self._dirs = set()
+
+    def _put_array(self, key: str, n: int, val: np.ndarray, files: list[Path]) -> tuple[dict[str, str], int]:
         folder = f"extra/{key}"
         (self.path / folder).mkdir(parents=True, exist_ok=True)
         if val.dtype.kind == "f" and np.isfinite(val).all() and (val >= 0).all():
             units, clipped = encode_depth(val)
-            return {"file": self._put(f"{folder}/{n:06d}.png", _png(units)), "encoding": "depth"}, clipped
+            return {"file": self._put(f"{folder}/{n:06d}.png", _png(units), files), "encoding": "depth"}, clipped
         if val.dtype in (np.uint8, np.uint16, np.bool_):
-            return {"file": self._put(f"{folder}/{n:06d}.png", _png(val.astype(np.uint8) if val.dtype == np.bool_
-                                                                    else val)),
+            img = val.astype(np.uint8) if val.dtype == np.bool_ else val
+            return {"file": self._put(f"{folder}/{n:06d}.png", _png(img), files),
                     "encoding": "bool" if val.dtype == np.bool_ else "png"}, 0
-        return {"file": self._put(f"{folder}/{n:06d}.npy", _npy(val)), "encoding": "npy"}, 0
+        return {"file": self._put(f"{folder}/{n:06d}.npy", _npy(val), files), "encoding": "npy"}, 0
 
-    def close(self) -> None:
+    def close(self, timeout: float = 5.0) -> None:
+        """Write what is queued (a background writer gets `timeout` seconds; frames still queued after that are
+        dropped and counted), commit, and finish the header."""
         if self._index.closed:
             return
+        if self._thread is not None and self._queue is not None:
+            deadline = time.monotonic() + timeout
+            while self._thread.is_alive():
+                try:
+                    self._queue.put(_CLOSE, timeout=0.1)
+                    break
+                except queue.Full:
+                    if time.monotonic() >= deadline:
+                        break
+            self._thread.join(max(0.0, deadline - time.monotonic()))
+            if self._thread.is_alive():  # the disk hangs: leave the thread (a daemon) and count what it holds
+                left = self._queue.qsize() + len(self._pending)
+                self.dropped += left
+                log.warning("recording '%s': %d frame(s) not written within %g s of close", self.path, left,
+                            timeout)
+                self._pending = []
+        else:
+            self._commit()
         self._index.close()
-        self._write_header(frames=self.count, clipped_pixels=self.clipped)
+        self._write_header(frames=self.committed, clipped_pixels=self.clipped, dropped=self.dropped)
         if self.clipped:
             warnings.warn(f"recording '{self.path}': {self.clipped} depth pixels beyond {DEPTH_MAX_M:.2f} m were "
                           f"clipped in {self.count} frames", stacklevel=2)
@@ -197,6 +345,9 @@ class RecordingWriter:
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
+
+
+_CLOSE = object()  # the background writer's end-of-queue marker
 
 
 def read_index(path: Path, uri: SourceURI) -> tuple[list[dict], int, bool]:

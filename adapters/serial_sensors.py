@@ -283,6 +283,7 @@ class SerialRangeSource(FrameSource):
     device (SerialException, unplugged adapter) is logged and reopened with capped exponential backoff."""
 
     live = True
+    query_keys = ("model", "baud", "timeout")
 
     def __init__(self, uri: SourceURI | str, port: Any = None, *, buffer: int = 128):
         uri = uri if isinstance(uri, SourceURI) else SourceURI.parse(uri)
@@ -356,7 +357,9 @@ class SerialRangeSource(FrameSource):
     def wait_first(self, timeout: float | None = None) -> Scan:
         """The first scan, waiting at most `timeout` (default: the URI's `timeout=`, 5 s); SourceError if none."""
         timeout = self.timeout if timeout is None else timeout
-        if not self.scans.wait_for(1, timeout):
+        if not self.scans.wait_for(1, timeout, self._stop_event):
+            if self.stopping:
+                raise SourceError(f"{self.url}: stopped while waiting for the first {self.label} scan")
             raise SourceError(self._silence_message(timeout))
         return self.scans.since(float("-inf"))[0][1]
 
@@ -393,10 +396,16 @@ class SerialRangeSource(FrameSource):
                 "points_per_scan": int(first.ranges.size), "scan_rate_hz": rate, "stats": self.stats}
 
     def close(self) -> None:
-        self._reader.stop()
+        """Stop the reader thread first: it closes the port itself on its way out, so the port is never closed
+        under a read in progress. A reader that does not stop in time keeps the port (it is a daemon thread)."""
+        self.stop()
+        self._reader.stop(join_timeout=2.0)
+        if self._reader.is_alive():
+            log.warning("%s: the reader thread did not stop within 2 s; leaving the port to it", self.url)
+            return
         if self._owns_port and self.port is not None:
             try:
-                self.port.close()
+                self.port.close()  # the reader never ran, or closed it already (closing twice is harmless)
             except Exception:  # already gone
                 pass
 

@@ -3,15 +3,21 @@
 A URI is `scheme:path?key=value&...` (`oak://id`, `serial:///dev/ttyUSB0?...` alike). Common query keys for
 recorded sources: `sparse=harris:1500|uniform:0.005|lines:64|native`, `frames=START:STOP[:STEP]`,
 `size=HxW` (centre-crop to the aspect ratio, then resize), `trial=N` (the sparse sampler's seed: replay trials
-differ by it; generated sources use `seed=` for their content).
+differ by it; generated sources use `seed=` for their content). Every source declares the keys it reads
+(`FrameSource.query_keys`) and refuses any other with the list of known ones, so a typo is an error rather than
+a silently different stream; COMMON_QUERY_KEYS are accepted by every source.
+
+Every source can be stopped from another thread (`stop()`, also done by `close()`): its waits end within a
+fraction of a second and its iterator returns, so a service can always shut down, whatever the sensor does.
 """
 from __future__ import annotations
 
 import abc
 import importlib
+import threading
 from dataclasses import dataclass, field
 from typing import Any, Iterator
-from urllib.parse import parse_qsl
+from urllib.parse import parse_qsl, urlencode
 
 import numpy as np
 
@@ -22,6 +28,8 @@ from .frame import Frame, center_crop_to_aspect, resize_frame
 BASE_QUERY_KEYS = ("frames", "size", "sparse", "seed", "trial")  # what RecordedSource itself reads
 # accepted by every source, live or recorded: the common corruptions of the image / the sparse input
 COMMON_QUERY_KEYS = ("corrupt", "corrupt_sparse")
+# live schemes; `cam:` is live for a device index or a /dev path, a recorded video otherwise
+LIVE_SCHEMES = ("oak", "serial")
 
 
 class SourceError(KitError):
@@ -54,7 +62,7 @@ class SourceURI:
     def with_query(self, **updates: Any) -> "SourceURI":
         q = dict(self.query)
         q.update({k: str(v) for k, v in updates.items() if v is not None})
-        qs = "&".join(f"{k}={v}" for k, v in q.items())
+        qs = encode_query(q)
         sep = "//" if self.scheme in ("oak", "serial") else ""
         return SourceURI.parse(f"{self.scheme}:{sep}{self.path}" + (f"?{qs}" if qs else ""))
 
@@ -96,13 +104,62 @@ class SourceURI:
             raise SourceError(f"{self.raw}: frames must be START:STOP[:STEP], got '{spec}'") from None
 
 
+def encode_query(query: dict[str, str]) -> str:
+    """The query string of `query`, URL-encoded (a value holding '&', '=' or '+' survives the round trip);
+    '/', ':' and ',' stay readable (paths, `harris:1500`, `a,b`)."""
+    return urlencode(query, safe="/:,")
+
+
+def check_query_keys(uri: SourceURI, known: tuple[str, ...] | list[str] | set[str], kind: str | None = None) -> None:
+    """Refuse query keys this source does not read, naming the ones it does."""
+    allowed = set(known) | set(COMMON_QUERY_KEYS)
+    unknown = sorted(set(uri.query) - allowed)
+    if unknown:
+        raise SourceError(f"{uri.raw}: unknown query parameter(s) {', '.join(unknown)} "
+                          f"(known for {kind or uri.scheme}: {', '.join(sorted(allowed))})")
+
+
+def is_live_uri(raw: str) -> bool:
+    """Whether a URI names a live sensor (decided from the URI alone, before anything is opened)."""
+    if "+serial:" in raw:
+        return True
+    scheme, _, rest = raw.partition(":")
+    scheme = scheme.lower()
+    if scheme in LIVE_SCHEMES:
+        return True
+    path = rest.partition("?")[0]
+    return scheme == "cam" and (path.isdigit() or path.startswith("/dev/"))
+
+
+def require_recorded(raw: str, why: str = "this command needs a recording") -> None:
+    """A one-line error for a live URI where only a recording will do (e.g. replay, which needs ground truth)."""
+    if is_live_uri(raw):
+        raise SourceError(f"'{raw}' is a live sensor; {why}: record it first (proxytta record --source "
+                          f"'{raw}' --out DIR), then use folder:DIR")
+
+
 class FrameSource(abc.ABC):
-    """Anything that yields Frames in time order."""
+    """Anything that yields Frames in time order.
+
+    `query_keys`: the query keys the source reads; others are refused at construction (None: the subclass checks
+    them itself, as the dataset readers do with readers.common.check_query)."""
 
     live: bool = False
+    query_keys: tuple[str, ...] | None = None
 
     def __init__(self, uri: SourceURI):
         self.uri = uri
+        self._stop_event = threading.Event()
+        if self.query_keys is not None:
+            check_query_keys(uri, self.query_keys)
+
+    def stop(self) -> None:
+        """Ask the source to end: waits return within a fraction of a second and iteration ends. Thread-safe."""
+        self._stop_event.set()
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop_event.is_set()
 
     @abc.abstractmethod
     def __iter__(self) -> Iterator[Frame]: ...
@@ -114,7 +171,7 @@ class FrameSource(abc.ABC):
                 "K": first.K.tolist()}
 
     def close(self) -> None:
-        pass
+        self.stop()
 
     def __enter__(self) -> "FrameSource":
         return self
@@ -181,6 +238,8 @@ class RecordedSource(FrameSource):
 
     def __iter__(self) -> Iterator[Frame]:
         for i in range(len(self)):
+            if self.stopping:
+                return
             yield self[i]
 
     def postprocess(self, frame: Frame) -> Frame:

@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from .frame import Frame
-from .source import RecordedSource, SourceError, SourceURI
+from .source import BASE_QUERY_KEYS, RecordedSource, SourceError, SourceURI
 
 SCENE_LEN = 75  # frames per room
 FPS = 30.0
@@ -567,6 +567,7 @@ class SyntheticSource(RecordedSource):
 
     native_sparse = False
     default_sparse = "harris"
+    query_keys = BASE_QUERY_KEYS + ("shift", "strength")
 
     def __init__(self, uri: SourceURI):
         if uri.path not in ("indoor", ""):

@@ -165,3 +165,66 @@ def test_paired_uri_errors(tmp_path, video):
     with pytest.raises(SourceError, match="no LD06 packet from loop:// in 0.3 s"):
         next(iter(src))
     src.close()
+
+
+def test_live_camera_that_disappears_and_returns_reconnects_and_frames_resume():
+    """A real OpenCV capture on a /dev path (a video file in /dev/shm): remove it, the reader thread loses it and
+    retries with backoff while the iterator waits; put it back, frames come again. stop() ends the wait."""
+    import threading
+    import uuid
+    from pathlib import Path
+
+    path = Path("/dev/shm") / f"proxytta-cam-{uuid.uuid4().hex[:8]}.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), FPS, (W, H))
+    for bgr in COLOURS_BGR:
+        writer.write(np.full((H, W, 3), bgr, np.uint8))
+    writer.release()
+    away = path.with_suffix(".away")
+    src = open_source(f"cam:{path}?fx=60&timeout=0.5")
+    times: list[float] = []
+
+    def consume():
+        for _ in src:
+            times.append(time.monotonic())
+
+    th = threading.Thread(target=consume, daemon=True)
+    th.start()
+    try:
+        deadline = time.monotonic() + 20
+        while len(times) < 3 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert len(times) >= 3
+        path.rename(away)  # unplugged
+        time.sleep(1.0)  # the reader notices (reads fail, reopening fails)
+        failures, gone_at, n_gone = src.reconnects, time.monotonic(), len(times)
+        time.sleep(1.5)
+        assert src.reconnects > failures and len(times) - n_gone <= 1  # no frames while it is gone
+        away.rename(path)  # plugged back in
+        deadline = time.monotonic() + 20
+        while len(times) < n_gone + 3 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert len(times) >= n_gone + 3 and times[-1] > gone_at + 1.5  # frames resumed
+        src.stop()
+        th.join(2)
+        assert not th.is_alive()  # the stop ended the iterator
+    finally:
+        src.close()
+        for p in (path, away):
+            if p.exists():
+                p.unlink()
+
+
+@pytest.mark.parametrize("uri, bad", [
+    ("cam:0?calib=x.yaml&shfit=1", "shfit"),
+    ("cam:{video}?fx=60&exposure=3", "exposure"),
+])
+def test_unknown_camera_query_keys_are_refused(video, uri, bad):
+    with pytest.raises(SourceError, match=rf"unknown query parameter\(s\) {bad} \(known for cam: .*calib.*fx"):
+        open_source(uri.format(video=video))
+
+
+def test_paired_unknown_key_is_refused(tmp_path, video):
+    ext = tmp_path / "T.json"
+    ext.write_text(json.dumps({"T_cam_from_sensor": np.eye(4).tolist()}))
+    with pytest.raises(SourceError, match=r"unknown query parameter\(s\) tolerence"):
+        open_source(f"cam:{video}+serial:loop://?model=ld06&extrinsics={ext}&tolerence=0.1")

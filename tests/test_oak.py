@@ -143,3 +143,5 @@ def test_bad_query_fails_before_the_device_search():
         open_source("oak://?sparse=bogus:1&timeout=30")
     with pytest.raises(SourceError, match="fps must be"):
         open_source("oak://?fps=0")
+    with pytest.raises(SourceError, match=r"unknown query parameter\(s\) fsp \(known for oak: .*fps"):
+        open_source("oak://?fsp=15&timeout=30")  # refused at once, not after a 30 s device search

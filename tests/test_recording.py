@@ -143,7 +143,7 @@ with RecordingWriter({str(tmp_path)!r}, sensor_meta={{}}) as w:
         assert f.gt.shape == (120, 160) and f.meta["stereo_depth"].shape == (120, 160)
 
 
-def test_writes_are_atomic(tmp_path):
+def test_no_temporary_files_and_the_index_names_every_frame(tmp_path):
     _record(tmp_path, 2)
     files = sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*") if p.is_file())
     assert not [p for p in files if p.rsplit("/", 1)[-1].startswith(".")]  # no temp names left behind
@@ -169,3 +169,42 @@ def test_errors(tmp_path):
     head.write_text(json.dumps({**json.loads(head.read_text()), "version": 99}))
     with pytest.raises(SourceError, match="version 99"):
         open_source(f"folder:{tmp_path / 'rec'}")
+
+
+def test_background_writer_drops_and_counts_rather_than_blocking(tmp_path):
+    """A writer thread behind a one-frame queue, fed large frames as fast as the caller can: frames it cannot
+    take are dropped and counted, the caller never waits for the disk, and what was kept is a valid recording."""
+    rng = np.random.default_rng(4)
+    frames = [_frame(i, rng, h=480, w=640) for i in range(30)]
+    w = RecordingWriter(tmp_path / "rec", sensor_meta={}, background=True, block=False, queue_frames=1)
+    kept = [w.write(f) for f in frames]  # a blocking put would never return False
+    w.close(timeout=60)
+    assert w.dropped == kept.count(False) > 0 and w.committed == kept.count(True)
+    assert w.dropped + w.committed == 30
+    src = open_source(f"folder:{tmp_path / 'rec'}")
+    assert [f.index for f in src] == [f.index for f, k in zip(frames, kept) if k]
+    assert json.loads((tmp_path / "rec" / "recording.json").read_text())["dropped"] == w.dropped
+
+
+def test_batched_commits_make_far_fewer_syncs_per_frame(tmp_path):
+    """6-8 fsyncs per frame before (an fsync and a folder fsync per image, one per index line); now one
+    durability barrier and one index fsync per batch of up to 16 frames."""
+    rng = np.random.default_rng(5)
+    with RecordingWriter(tmp_path / "rec", sensor_meta={}, commit_every=16, commit_every_s=60) as w:
+        for i in range(48):
+            w.write(_frame(i, rng))
+    assert w.committed == 48
+    assert w.syncs / 48 <= 0.2, f"{w.syncs} syncs for 48 frames"
+    assert len(open_source(f"folder:{tmp_path / 'rec'}")) == 48
+
+
+def test_uncommitted_frames_are_not_in_the_recording(tmp_path):
+    """The index is the commit point: files of a batch not yet committed do not make frames."""
+    rng = np.random.default_rng(6)
+    w = RecordingWriter(tmp_path / "rec", sensor_meta={}, commit_every=100, commit_every_s=60)
+    for i in range(3):
+        w.write(_frame(i, rng))
+    assert (tmp_path / "rec" / "rgb" / "000002.png").is_file()  # the files are there ...
+    assert (tmp_path / "rec" / "index.jsonl").read_bytes() == b""  # ... but no frame is committed yet
+    w.close()
+    assert len(open_source(f"folder:{tmp_path / 'rec'}")) == 3

@@ -249,3 +249,51 @@ def test_missing_port_and_bad_model_fail_clearly():
     with pytest.raises(SourceError, match="pair it with a camera"):
         iter(src)
     src.close()
+
+
+def test_close_stops_the_reader_before_the_port_is_closed():
+    """The reader thread, not close(), closes the port: after close() the thread has ended and the port is shut,
+    while bytes were still streaming in over a real pty."""
+    import threading
+
+    master, slave = os.openpty()
+    stop = threading.Event()
+
+    def feed():
+        while not stop.is_set():
+            os.write(master, revolution())
+            time.sleep(0.01)
+
+    th = threading.Thread(target=feed, daemon=True)
+    th.start()
+    try:
+        src = open_source(f"serial://{os.ttyname(slave)}?model=ld06&timeout=2")
+        src.wait_first()
+        port = src.port
+        t0 = time.monotonic()
+        src.close()
+        assert time.monotonic() - t0 < 1.0
+        assert not src._reader.is_alive() and not port.is_open
+        assert src.stats["failures"] == 0  # no read ever hit a closed port
+    finally:
+        stop.set()
+        th.join(1)
+        os.close(master)
+        os.close(slave)
+
+
+def test_unknown_serial_query_key_is_refused_before_the_port_opens():
+    with pytest.raises(SourceError, match=r"unknown query parameter\(s\) bauds \(known for serial: .*baud.*model"):
+        open_source("serial:///dev/ttyNOPE0?model=ld06&bauds=9600")
+
+
+def test_wait_first_ends_on_stop():
+    import threading
+
+    src = open_source("serial:loop://?model=ld06&timeout=30")
+    threading.Timer(0.3, src.stop).start()
+    t0 = time.monotonic()
+    with pytest.raises(SourceError, match="stopped while waiting"):
+        src.wait_first()
+    assert time.monotonic() - t0 < 1.5
+    src.close()
