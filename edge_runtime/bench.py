@@ -88,7 +88,8 @@ def _attr(node: Any, name: str) -> int:
 
 def frame_flops(bundle: Any, variant: str, inner_iter: int, uses_proxy: bool, adapts: bool,
                 predict_role: str = "predict", predicts: bool = True) -> dict[str, float]:
-    """GFLOPs (2 × MACs) of one frame's graphs: encode + proxy target + inner × adapt_step + predict.
+    """GFLOPs (2 × MACs) of one frame's graphs: encode + inner × (proxy target + adapt_step) + predict (the engine
+    recomputes the proxy target every inner step: the layer it goes through changes between steps).
     `predicts`: whether the frame runs the predict graph (not in low-latency mode after a successful step)."""
     graphs = bundle.manifest["variants"][variant]["graphs"]
     per = {role: 2.0 * graph_macs(bundle.path / graphs[role]) / 1e9
@@ -96,7 +97,7 @@ def frame_flops(bundle: Any, variant: str, inner_iter: int, uses_proxy: bool, ad
     per["predict"] = per.pop(predict_role)
     total = per["encode"] + (per["predict"] if predicts or not adapts else 0.0)
     if adapts:
-        total += inner_iter * per["adapt_step"] + (per["proxy_target"] if uses_proxy else 0.0)
+        total += inner_iter * (per["adapt_step"] + (per["proxy_target"] if uses_proxy else 0.0))
     return {**{f"{k}_gflop": v for k, v in per.items()}, "frame_gflop": total}
 
 

@@ -5,6 +5,10 @@ from __future__ import annotations
 import argparse
 import sys
 
+# = 100 × reduced_precision.DEFAULT_MAX_REL_CHANGE; not imported from there: the CLI imports every command module
+# when it builds its parser, and reduced_precision imports torch
+MAX_ACCURACY_LOSS_PCT = 2.0
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", required=True, help="model folder (config.json, model.safetensors, proxy_heads)")
@@ -19,6 +23,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fp16", action="store_true", help="also write predict_fp16.onnx and measure its MAE")
     parser.add_argument("--int8", action="store_true", help="also write predict_int8.onnx (needs --calib)")
     parser.add_argument("--calib", metavar="URI", help="frames for int8 calibration, e.g. synthetic:indoor?frames=16")
+    parser.add_argument("--max-accuracy-loss", type=float, default=MAX_ACCURACY_LOSS_PCT, metavar="PCT",
+                        help="write an fp16/int8 graph only if its MAE on the parity frames' ground truth is at most "
+                             "this many percent above float32 (default %(default)g)")
     parser.add_argument("--opset", type=int, help="ONNX opset (default 18: onnxruntime's opset-18 AveragePool kernel is much faster on CPU)")
     parser.add_argument("--parity", metavar="URI", help="frames for the parity figures and reduced-precision MAE "
                                                        "(default: TUM fr1/desk from ../shared/data/real, else synthetic)")
@@ -43,7 +50,8 @@ def run(args: argparse.Namespace) -> int:
     variants = ("fast", "full") if args.variant == "both" else (args.variant,)
     result = export_bundle(model, heads, args.height, args.width, args.out, variants=variants, fp16=args.fp16,
                            int8_calib=args.calib if args.int8 else None, opset=args.opset, parity_uri=args.parity,
-                           parity_frames=args.parity_frames, progress=not args.quiet)
+                           parity_frames=args.parity_frames, progress=not args.quiet,
+                           max_rel_change=args.max_accuracy_loss / 100)
     m = result.manifest
     sizes = ", ".join(f"{name} {g['size_bytes'] / 1e6:.2f} MB" for name, g in m["graphs"].items())
     print(f"wrote {result.path} in {result.seconds:.0f} s: {sizes}")
@@ -51,8 +59,15 @@ def run(args: argparse.Namespace) -> int:
         if f["mae_mm"] is None:
             print(f"{kind}: no ground truth in {f['data']}, accuracy not measured")
         else:
-            print(f"{kind}: MAE {f['mae_mm']:.1f} mm vs fp32 {f['mae_mm_fp32']:.1f} mm ({100 * f['rel_change']:+.2f} %)")
+            limit = f"; threshold {100 * f['threshold']:.2f} %" if "threshold" in f else ""
+            print(f"{kind}: MAE {f['mae_mm']:.1f} mm vs fp32 {f['mae_mm_fp32']:.1f} mm ({100 * f['rel_change']:+.2f} %"
+                  f"{limit})")
+    refused = [f["refused"] for f in m["reduced_precision"].values() if f.get("refused")]
+    for why in refused:
+        print(f"proxytta export: refused {why}", file=sys.stderr)
     print(format_table(result.checks))
+    if refused:
+        return 1
     if not result.ok:
         failed = [c.name for c in result.checks if not c.ok]
         print(f"proxytta export: the bundle was written but failed: {'; '.join(failed)}", file=sys.stderr)

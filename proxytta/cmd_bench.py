@@ -7,6 +7,12 @@ ONNX graphs (conv and matmul FLOPs) and the runtime's achieved GFLOP/s, the adap
 measured peak (a 2048² float32 matmul with the same threads); then, from a runtime-only subprocess (no torch
 reference, no exporter), its peak resident memory and its start-up time (bundle load → first prediction).
 
+The compiled reference (on by default, `--no-compiled` to skip) is the same torch loop under `torch.compile`
+(TorchInductor, export/compiled_reference.py): what a user who wants speed from plain torch tries first. It joins the
+frame-by-frame rotation; its compilation runs on one frame before the timed ones and is reported apart.
+`--size 240x320,480x640` adds one row per resolution (a fast-variant bundle exported for it into a temp folder when
+the bundle is another size): the runtime-only worker's per-frame time, peak RSS and the frame's share of peak.
+
 On a busy small CPU the reference's OpenMP team stalls at its barriers (frames of seconds; the runtime keeps its
 torch ops on one thread and its onnxruntime pool from spinning, so it barely notices): the speed-up is then that
 of the load, not of the code. The table says so when the reference's p95 exceeds 3× its median; measure on a
@@ -18,6 +24,7 @@ import json
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +39,8 @@ HEADLINE = "proxytta-fast/adapt-then-predict"
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bundle", default=str(DEFAULT_BUNDLE), help="bundle folder (default %(default)s)")
     p.add_argument("--model", default=None, help=f"torch model for the reference (default {DEFAULT_MODEL})")
+    p.add_argument("--arch", default=None, help="the network the model folder must hold (edgedc, msgchn or "
+                   "package.module:Class; default: what its config.json says)")
     p.add_argument("--data", default=SAMPLE_STREAM, help="frames to run on (default %(default)s)")
     p.add_argument("--frames", type=int, default=12, help="timed frames per method and mode (default %(default)s)")
     p.add_argument("--warmup", type=int, default=2, help="untimed frames first (default %(default)s)")
@@ -43,6 +52,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="the runtime's predict graph (default %(default)s; the reference is float32)")
     p.add_argument("--worker-frames", type=int, default=8, help="frames of the runtime-only memory/start-up "
                    "process (default %(default)s)")
+    p.add_argument("--no-compiled", dest="compiled", action="store_false",
+                   help="skip the torch.compile reference (its compilation takes minutes on a small CPU)")
+    p.add_argument("--compile-backend", default="inductor", help="torch.compile backend of the compiled reference "
+                   "(default %(default)s; 'eager' checks the code path without compiling)")
+    p.add_argument("--size", default=None, metavar="HxW[,HxW...]",
+                   help="also time the runtime at these input sizes (bundles exported for them into a temp folder)")
     p.add_argument("--json", action="store_true", help="print the results as one JSON object on the last line")
 
 
@@ -104,6 +119,8 @@ def run(args: argparse.Namespace) -> int:
     from edge_runtime.engine import Engine
     from edge_runtime.methods import methods_from_manifest
     from edge_runtime.metrics import depth_metrics
+    from export.archs import check_matches_bundle
+    from export.compiled_reference import CompiledTorchBackend
     from export.model import load_model
     from export.torch_backend import TorchBackend
 
@@ -111,7 +128,8 @@ def run(args: argparse.Namespace) -> int:
         raise KitError("--frames and --threads must be ≥ 1, --warmup ≥ 0")
     torch.set_num_threads(args.threads)
     bundle = load_bundle(args.bundle)
-    model, heads = load_model(args.model or DEFAULT_MODEL)
+    model, heads = load_model(args.model or DEFAULT_MODEL, args.arch)
+    check_matches_bundle(model, bundle.manifest, str(args.model or DEFAULT_MODEL), args.bundle)
     table = methods_from_manifest(bundle.presets)
     todo = _plan(args, table, bundle.variants)
     with open_source(args.data, size=f"{bundle.height}x{bundle.width}") as src:
@@ -122,13 +140,18 @@ def run(args: argparse.Namespace) -> int:
     results: dict[str, dict] = {}
     for name, mode in tqdm(todo, desc="bench", unit="run", leave=False):
         spec = table[name]
-        ref = TorchBackend(model, heads, spec, mode=mode)
-        eng = Engine(bundle, spec, mode=mode, threads=args.threads, predict_precision=args.precision)
-        rows: dict[str, list[dict[str, float]]] = {"reference": [], "runtime": []}
+        sides = {"reference": TorchBackend(model, heads, spec, mode=mode)}
+        compile_s = None
+        if args.compiled:
+            comp = CompiledTorchBackend(model, heads, spec, mode=mode, backend=args.compile_backend)
+            compile_s = comp.warm_up(frames[0].rgb, frames[0].sparse)  # then back to the source state
+            sides["compiled"] = comp
+        sides["runtime"] = Engine(bundle, spec, mode=mode, threads=args.threads, predict_precision=args.precision)
+        rows: dict[str, list[dict[str, float]]] = {side: [] for side in sides}
+        order = list(sides)
         for k, f in enumerate(frames):
-            pair = (("reference", ref), ("runtime", eng))
-            for side, backend in pair if k % 2 == 0 else pair[::-1]:
-                res = backend.process(f.rgb, f.sparse, k)
+            for side in order[k % len(order):] + order[:k % len(order)]:  # each side first in turn
+                res = sides[side].process(f.rgb, f.sparse, k)
                 if k >= args.warmup:
                     met = depth_metrics(res.depth, f.gt, prof["eval_min"], prof["eval_max"], prof.get("bottom_crop"))
                     rows[side].append({**res.timings_ms, "mae_mm": met["mae_mm"] if met else np.nan})
@@ -136,16 +159,24 @@ def run(args: argparse.Namespace) -> int:
         ref_ms, rt_ms = entry["reference"]["total_ms"]["median"], entry["runtime"]["total_ms"]["median"]
         entry["speedup"] = ref_ms / rt_ms
         mr, mt = entry["reference"]["mae_mm"], entry["runtime"]["mae_mm"]
-        entry["mae_rel_diff"] = abs(mt - mr) / mr if mr and mt is not None else None
+        entry["mae_rel_diff"] = _rel(mt, mr)
+        if args.compiled:
+            entry["compile_s"] = compile_s
+            entry["speedup_compiled"] = entry["compiled"]["total_ms"]["median"] / rt_ms
+            entry["compiled_mae_rel_diff"] = _rel(entry["compiled"]["mae_mm"], mr)
         fl = frame_flops(bundle, spec.variant, spec.inner_iter, spec.uses_proxy, spec.adapts, predict_role,
                          predicts=mode == MODES[0])
         entry["gflop"] = fl
         entry["gflop_per_frame"] = fl["frame_gflop"]
         entry["achieved_gflops"] = fl["frame_gflop"] / (rt_ms / 1000)
         if spec.adapts and spec.inner_iter:
-            step_ms = entry["runtime"]["stages_ms"]["adapt_step"] / spec.inner_iter
+            stages = entry["runtime"]["stages_ms"]
+            step_ms = stages["adapt_step"] / spec.inner_iter
             entry["adapt_step_ms"] = step_ms
             entry["adapt_step_gflops"] = fl["adapt_step_gflop"] / (step_ms / 1000)
+            if spec.uses_proxy:
+                entry["proxy_target_ms"] = stages.get("proxy_target", 0.0)
+                entry["proxy_target_share"] = entry["proxy_target_ms"] / rt_ms
         results[f"{name}/{mode}"] = entry
 
     with tempfile.TemporaryDirectory(prefix="proxytta-bench-") as tmp:
@@ -157,40 +188,149 @@ def run(args: argparse.Namespace) -> int:
         e["achieved_share_of_peak"] = e["achieved_gflops"] / peak
         if "adapt_step_gflops" in e:
             e["adapt_step_share_of_peak"] = e["adapt_step_gflops"] / peak
-    _print_table(args, bundle, results, workers, peak)
+    sizes = _size_rows(args, bundle, model, heads, todo, peak, workers) if args.size else []
+    precisions = _precision_rows(args, bundle, table, frames)
+    _print_table(args, bundle, results, workers, peak, sizes, precisions)
     main = results.get(HEADLINE) or next(iter(results.values()))
     headline_worker = workers.get(HEADLINE.split("/")[0]) or next(iter(workers.values()))
     if args.json:
         out = {"reference_ms": main["reference"]["total_ms"]["median"],
                "runtime_ms": main["runtime"]["total_ms"]["median"], "speedup": main["speedup"],
                "peak_rss_mb": headline_worker["peak_rss_mb"], "startup_ms": headline_worker["startup_ms"],
-               "mae_rel_diff": main["mae_rel_diff"], "peak_gflops": peak,
-               "adapt_step_share_of_peak": main.get("adapt_step_share_of_peak"), "headline": HEADLINE
+               "import_ms": headline_worker["import_ms"], "mae_rel_diff": main["mae_rel_diff"], "peak_gflops": peak,
+               "adapt_step_share_of_peak": main.get("adapt_step_share_of_peak"),
+               "frame_share_of_peak": main["achieved_share_of_peak"],
+               "proxy_target_ms": main.get("proxy_target_ms"), "headline": HEADLINE
                if HEADLINE in results else next(iter(results)), "threads": args.threads,
                "size": [bundle.height, bundle.width], "frames": args.frames, "warmup": args.warmup,
-               "precision": args.precision, "methods": results, "runtime_only": workers}
+               "precision": args.precision, "methods": results, "runtime_only": workers, "sizes": sizes,
+               "reduced_precision": precisions}
+        if args.compiled:
+            out.update(compiled_reference_ms=main["compiled"]["total_ms"]["median"],
+                       speedup_compiled=main["speedup_compiled"], compile_s=main["compile_s"],
+                       compile_backend=args.compile_backend)
         print(json.dumps(out))
     return 0
 
 
-def _print_table(args: argparse.Namespace, bundle, results: dict, workers: dict, peak: float) -> None:
+def _rel(value: float | None, ref: float | None) -> float | None:
+    return abs(value - ref) / ref if ref and value is not None else None
+
+
+def _parse_sizes(text: str) -> list[tuple[int, int]]:
+    from adapters.errors import KitError
+
+    sizes = []
+    for item in [t for t in text.split(",") if t]:
+        try:
+            h, w = (int(v) for v in item.lower().split("x"))
+        except ValueError:
+            raise KitError(f"--size {text}: '{item}' is not HxW (e.g. 240x320)") from None
+        if h <= 0 or w <= 0 or h % 16 or w % 16:
+            raise KitError(f"--size {item}: height and width must be positive multiples of 16")
+        sizes.append((h, w))
+    return sizes
+
+
+def _precision_rows(args: argparse.Namespace, bundle, table: dict, frames: list) -> dict[str, dict]:
+    """Each reduced-precision predict graph of the bundle against float32, alternating per frame on the bench
+    frames (encode + predict, no adaptation): predict ms, the speed-up, the MAE change on the frames' ground truth,
+    and the change export measured on its parity frames."""
+    from edge_runtime.engine import Engine
+    from edge_runtime.metrics import depth_metrics
+
+    graphs = bundle.manifest["variants"].get("fast", {}).get("graphs", {})
+    kinds = [k for k in ("fp16", "int8") if f"predict_{k}" in graphs]
+    if not kinds or "none" not in table:
+        return {}
+    prof, out = bundle.profile, {}
+    for kind in kinds:
+        engines = {p: Engine(bundle, table["none"], threads=args.threads, predict_precision=p) for p in ("fp32", kind)}
+        rows: dict[str, list[tuple[float, float]]] = {p: [] for p in engines}
+        for k, f in enumerate(frames):
+            for p in list(engines) if k % 2 == 0 else list(engines)[::-1]:
+                res = engines[p].process(f.rgb, f.sparse, k)
+                if k >= args.warmup:
+                    met = depth_metrics(res.depth, f.gt, prof["eval_min"], prof["eval_max"], prof.get("bottom_crop"))
+                    rows[p].append((res.timings_ms["predict"], met["mae_mm"] if met else np.nan))
+        ms = {p: float(np.median([r[0] for r in rs])) for p, rs in rows.items()}
+        mae = {p: float(np.nanmean([r[1] for r in rs])) if any(np.isfinite(r[1]) for r in rs) else None
+               for p, rs in rows.items()}
+        export_fig = bundle.manifest.get("reduced_precision", {}).get(kind, {})
+        out[kind] = {"predict_ms": ms[kind], "predict_ms_fp32": ms["fp32"], "speedup": ms["fp32"] / ms[kind],
+                     "mae_mm": mae[kind], "mae_mm_fp32": mae["fp32"],
+                     "mae_rel_change": (mae[kind] - mae["fp32"]) / mae["fp32"] if mae[kind] and mae["fp32"] else None,
+                     "export_rel_change": export_fig.get("rel_change"), "export_data": export_fig.get("data")}
+    return out
+
+
+def _size_rows(args: argparse.Namespace, bundle, model, heads, todo: list[tuple[str, str]], peak: float,
+               workers: dict) -> list[dict]:
+    """Per input size: the runtime-only worker (headline method) on the data at that size; a fast-variant bundle is
+    exported into a temp folder for every size the bundle is not."""
+    from adapters import open_source
+    from edge_runtime.bench import frame_flops, save_frames
+    from edge_runtime.bundle import load_bundle
+    from edge_runtime.methods import methods_from_manifest
+    from export.bundle_writer import export_bundle
+
+    method = HEADLINE.split("/")[0] if any(n == HEADLINE.split("/")[0] for n, _ in todo) else todo[0][0]
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="proxytta-bench-size-") as tmp:
+        for h, w in _parse_sizes(args.size):
+            if (h, w) == (bundle.height, bundle.width):
+                b, exported_s = bundle, None
+            else:
+                t = time.perf_counter()
+                out = Path(tmp) / f"b{h}x{w}"
+                export_bundle(model, heads, h, w, out, variants=("fast",), parity_uri=args.data, progress=False)
+                b, exported_s = load_bundle(out), time.perf_counter() - t
+            with open_source(args.data, size=f"{h}x{w}") as src:
+                n = len(src)
+                frames = [src[i % n] for i in range(args.worker_frames)]
+            frames_file = str(Path(tmp) / f"frames{h}x{w}.safetensors")
+            save_frames(frames_file, [(f.rgb, f.sparse) for f in frames])
+            wk = workers.get(method) if b is bundle else None
+            wk = wk or _worker(args, str(b.path), method, frames_file)
+            spec = methods_from_manifest(b.presets)[method]
+            fl = frame_flops(b, spec.variant, spec.inner_iter, spec.uses_proxy, spec.adapts)
+            ms = wk["frame_ms"]
+            rows.append({"height": h, "width": w, "method": method, "frame_ms": ms, "peak_rss_mb": wk["peak_rss_mb"],
+                         "startup_ms": wk["startup_ms"], "gflop_per_frame": fl["frame_gflop"],
+                         "share_of_peak": fl["frame_gflop"] / (ms / 1000) / peak if ms else None,
+                         "export_s": exported_s})
+    return rows
+
+
+def _print_table(args: argparse.Namespace, bundle, results: dict, workers: dict, peak: float,
+                 sizes: list[dict], precisions: dict[str, dict]) -> None:
+    compiled = args.compiled
+    sides = "reference, compiled reference and runtime" if compiled else "reference and runtime"
     print(f"{bundle.path} at {bundle.height}×{bundle.width}, {args.threads} threads, {args.frames} timed frames "
-          f"(+{args.warmup} warm-up) per row, reference and runtime alternating per frame; runtime predict "
-          f"{args.precision}")
-    head = (f"{'method/mode':<34} {'reference ms':>15} {'runtime ms':>15} {'speed-up':>8} {'MAE ref':>8} "
+          f"(+{args.warmup} warm-up) per row, {sides} in turn per frame; runtime predict {args.precision}")
+    comp_head = f" {'compiled ms':>15} {'vs comp':>7}" if compiled else ""
+    head = (f"{'method/mode':<34} {'reference ms':>15}{comp_head} {'runtime ms':>15} {'speed-up':>8} {'MAE ref':>8} "
             f"{'MAE rt':>8} {'ΔMAE':>6} {'GFLOP':>6} {'GFLOP/s':>7}")
     print(head)
     print("-" * len(head))
+    ms = lambda side: f"{side['total_ms']['median']:>7.1f} /{side['total_ms']['p95']:>6.1f}"  # noqa: E731
     for key, e in results.items():
         r, t = e["reference"], e["runtime"]
         mae = lambda v: f"{v:8.1f}" if v is not None else f"{'-':>8}"  # noqa: E731
         diff = f"{100 * e['mae_rel_diff']:5.2f}%" if e["mae_rel_diff"] is not None else f"{'-':>6}"
-        print(f"{key:<34} {r['total_ms']['median']:>7.1f} /{r['total_ms']['p95']:>6.1f} "
-              f"{t['total_ms']['median']:>7.1f} /{t['total_ms']['p95']:>6.1f} {e['speedup']:>7.2f}× "
+        comp = f" {ms(e['compiled'])} {e['speedup_compiled']:>6.2f}×" if compiled else ""
+        print(f"{key:<34} {ms(r)}{comp} {ms(t)} {e['speedup']:>7.2f}× "
               f"{mae(r['mae_mm'])} {mae(t['mae_mm'])} {diff} {e['gflop_per_frame']:>6.2f} "
               f"{e['achieved_gflops']:>7.1f}")
-    print("(ms: median / p95 per frame; MAE in mm on the frames' ground truth; GFLOP: conv + matmul work per frame "
+    print("(ms: median / p95 per frame; speed-up: reference / runtime" + (", vs comp: compiled reference / runtime"
+          if compiled else "") + "; MAE in mm on the frames' ground truth; GFLOP: conv + matmul work per frame "
           "from the ONNX graphs; GFLOP/s: achieved by the runtime)")
+    if compiled:
+        print(f"compiled reference (torch.compile, backend {args.compile_backend}, warm-up excluded): compilation "
+              + ", ".join(f"{k.split('/')[0]} {e['compile_s']:.0f} s" for k, e in results.items()
+                          if e.get("compile_s") is not None)
+              + "; MAE vs eager " + ", ".join(f"{100 * e['compiled_mae_rel_diff']:.2f} %" for e in results.values()
+                                               if e.get("compiled_mae_rel_diff") is not None))
     stalled = [k for k, e in results.items()
                if e["reference"]["total_ms"]["p95"] > 3 * e["reference"]["total_ms"]["median"]]
     if stalled:
@@ -200,14 +340,36 @@ def _print_table(args: argparse.Namespace, bundle, results: dict, workers: dict,
     for key, e in results.items():
         for side in ("reference", "runtime"):
             st = e[side]["stages_ms"]
-            print(f"  {key:<34} {side:<9} " + ", ".join(f"{s} {v:.1f}" for s, v in st.items()))
+            if st:
+                print(f"  {key:<34} {side:<9} " + ", ".join(f"{s} {v:.1f}" for s, v in st.items()))
     print(f"adapt step (runtime, per step; machine peak {peak:.1f} GFLOP/s, float32 matmul, {args.threads} threads):")
     for key, e in results.items():
         if "adapt_step_ms" in e:
             print(f"  {key:<34} {e['adapt_step_ms']:.1f} ms, {e['gflop']['adapt_step_gflop']:.2f} GFLOP, "
                   f"{e['adapt_step_gflops']:.1f} GFLOP/s = {100 * e['adapt_step_share_of_peak']:.0f} % of peak; "
                   f"whole frame {100 * e['achieved_share_of_peak']:.0f} %")
+    proxy = [(k, e) for k, e in results.items() if "proxy_target_ms" in e]
+    if proxy:
+        print("proxy target (layer on the stored null feature + proxy_target graph, every inner step):")
+        for key, e in proxy:
+            print(f"  {key:<34} {e['proxy_target_ms']:.1f} ms per frame = {100 * e['proxy_target_share']:.1f} % "
+                  f"of the frame ({e['gflop']['proxy_target_gflop']:.2f} GFLOP per step)")
     print("runtime-only process (no torch reference, no exporter):")
     for m, w in workers.items():
         print(f"  {m:<16} peak RSS {w['peak_rss_mb']:.0f} MB, start-up (bundle load → first prediction) "
               f"{w['startup_ms']:.0f} ms (+{w['import_ms']:.0f} ms imports), frame {w['frame_ms'] or 0:.1f} ms")
+    if sizes:
+        print(f"per input size (runtime-only process, {sizes[0]['method']}, adapt-then-predict):")
+        print(f"  {'size':<9} {'frame ms':>9} {'GFLOP':>7} {'share of peak':>13} {'peak RSS MB':>11}")
+        for r in sizes:
+            share = f"{100 * r['share_of_peak']:.0f} %" if r["share_of_peak"] is not None else "-"
+            print(f"  {r['height']}×{r['width']:<5} {r['frame_ms'] or 0:>9.1f} {r['gflop_per_frame']:>7.2f} "
+                  f"{share:>13} {r['peak_rss_mb']:>11.0f}")
+    if precisions:
+        print("reduced-precision predict graphs (against float32, alternating per frame; no adaptation):")
+        for kind, r in precisions.items():
+            rel = f"{100 * r['mae_rel_change']:+.2f} %" if r["mae_rel_change"] is not None else "n/a"
+            exp = (f"; at export {100 * r['export_rel_change']:+.2f} % on {r['export_data']}"
+                   if r["export_rel_change"] is not None else "")
+            print(f"  {kind:<5} predict {r['predict_ms']:.1f} ms vs {r['predict_ms_fp32']:.1f} ms = {r['speedup']:.2f}×, "
+                  f"MAE {rel} on these frames{exp}")

@@ -1,0 +1,70 @@
+"""Two ONNX files of the same graph role, timed alternately on one real frame's inputs (same process, same
+session settings), with their outputs compared: the measure of a graph rewrite.
+
+    python tools/ab_graphs.py --bundle bundles/default --graph adapt_step A.onnx B.onnx [--runs 30] [--threads 2]
+
+Prints each file's median ms, B/A, and the largest relative output difference (L2 per output)."""
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from profile_graph import _frame, graph_feeds  # noqa: E402
+
+from edge_runtime.bundle import load_bundle  # noqa: E402
+
+
+def session(path: str, threads: int, opt_level: str = "ORT_ENABLE_ALL"):
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.graph_optimization_level = getattr(ort.GraphOptimizationLevel, opt_level)
+    opts.intra_op_num_threads, opts.inter_op_num_threads = threads, 1
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    opts.log_severity_level = 3
+    return ort.InferenceSession(path, sess_options=opts, providers=["CPUExecutionProvider"])
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python tools/ab_graphs.py")
+    p.add_argument("files", nargs="+", help="ONNX files (the first is the baseline)")
+    p.add_argument("--bundle", default="bundles/default")
+    p.add_argument("--graph", default="adapt_step")
+    p.add_argument("--variant", default="fast")
+    p.add_argument("--runs", type=int, default=30)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--opt-levels", default=None, help="comma list of ORT levels per file (default all)")
+    args = p.parse_args(argv)
+    bundle = load_bundle(args.bundle)
+    feeds = graph_feeds(bundle, args.variant, args.graph, *_frame(None, bundle.height, bundle.width))
+    levels = args.opt_levels.split(",") if args.opt_levels else ["ORT_ENABLE_ALL"] * len(args.files)
+    sessions = [session(f, args.threads, lv) for f, lv in zip(args.files, levels)]
+    outs = [s.run(None, feeds) for s in sessions]
+    times: list[list[float]] = [[] for _ in sessions]
+    for k in range(args.runs):
+        order = list(range(len(sessions)))
+        order = order if k % 2 == 0 else order[::-1]
+        for i in order:
+            t = time.perf_counter()
+            sessions[i].run(None, feeds)
+            times[i].append((time.perf_counter() - t) * 1000)
+    base = statistics.median(times[0])
+    names = [o.name for o in sessions[0].get_outputs()]
+    for f, lv, ts, out in zip(args.files, levels, times, outs):
+        diffs = [float(np.linalg.norm(b - a) / max(np.linalg.norm(a), 1e-30)) for a, b in zip(outs[0], out)]
+        worst = max(zip(diffs, names))
+        print(f"{f} [{lv}]: median {statistics.median(ts):.1f} ms, ×{statistics.median(ts) / base:.3f} of the first; "
+              f"largest output difference {worst[0]:.1e} ({worst[1]})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
