@@ -176,13 +176,13 @@ def _worker(argv: list[str]) -> int:
         torch.set_num_threads(args.threads)
     from .bundle import load_bundle
     from .engine import Engine
-    from .methods import methods_from_manifest
+    from .methods import get_method, methods_from_manifest
 
     import_ms = (time.perf_counter() - t0) * 1000
     given = load_frames(args.frames_file) if args.frames_file else []
     t1 = time.perf_counter()
     bundle = load_bundle(args.bundle)
-    engine = Engine(bundle, methods_from_manifest(bundle.presets)[args.method], mode=args.mode,
+    engine = Engine(bundle, get_method(args.method, table=methods_from_manifest(bundle.presets)), mode=args.mode,
                     threads=args.threads, predict_precision=args.precision)
     frames = given or [_random_frame(bundle.height, bundle.width)]
     engine.process(*frames[0])
@@ -199,4 +199,9 @@ def _worker(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(_worker(sys.argv[1:]))
+    from adapters.errors import KitError
+
+    try:
+        sys.exit(_worker(sys.argv[1:]))
+    except KitError as exc:  # a bad argument is one line, as from the proxytta command
+        sys.exit(f"python -m edge_runtime.bench: error: {exc}")

@@ -31,7 +31,8 @@ from .bundle import FEATURES, LOSS_CONSTANTS, Bundle, rgb_to_input, sparse_to_in
 from .guard import DivergenceGuard, Event, GuardConfig
 from .layer import make_adaptation_layer
 from .methods import ADAPTER, ADAPTER_AND_BN, DECODER_BN, MethodSpec
-from .statefile import StateError, load_optimizer_tensors, load_state, optimizer_tensors, save_state
+from .statefile import (StateError, check_identity, load_optimizer_tensors, load_state, optimizer_tensors,
+                        save_state)
 
 MODES = ("adapt-then-predict", "low-latency")
 STAGES = ("encode", "proxy_target", "adapt_step", "backward_optimizer", "predict")
@@ -175,12 +176,27 @@ class Engine:
         save_state(path, tensors, meta)
 
     def load_state(self, path: str) -> str | None:
-        """Resume from a state file; on a corrupt or mismatched file keep the source weights and say why."""
+        """Resume from a state file; on a corrupt or mismatched file keep the source weights and say why.
+
+        Resuming restores the adapted weights and the optimiser's moments and step; the hyperparameters (lr,
+        betas, eps) stay the ones this run was configured with (`resume_note` says when the file had others).
+        A state saved by another method is refused: its moments belong to other parameters and losses."""
+        self.resume_note = None
         try:
-            tensors, meta = load_state(path, expect=self.state_identity())
+            tensors, meta = load_state(path)
+            if meta.get("method") != self.method.name:
+                raise StateError(f"{path}: state was saved by method '{meta.get('method')}', this run uses "
+                                 f"'{self.method.name}': a state resumes only the method that saved it")
+            check_identity(path, meta, self.state_identity())
             self._load_weights(tensors)
             if self.optimizer is not None and "optimizer" in meta:
                 load_optimizer_tensors(self.optimizer, tensors, meta["optimizer"])
+                saved = (meta["optimizer"].get("param_groups") or [{}])[0]
+                g = self.optimizer.param_groups[0]
+                changed = [f"{k} {g[k]!r} (the state had {saved[k]!r})" for k in ("lr", "betas", "eps")
+                           if k in saved and list(np.atleast_1d(saved[k])) != list(np.atleast_1d(g[k]))]
+                if changed:
+                    self.resume_note = "keeping the configured " + ", ".join(changed)
         except (StateError, KeyError, RuntimeError, ValueError) as exc:
             self.reset()
             msg = f"{exc}; using the source weights" if isinstance(exc, StateError) else \
@@ -357,8 +373,8 @@ class Adam:
             p = self.params[i]
             state[i] = {k: (v.clone() if k == "step" else v.to(p.dtype).clone().reshape(p.shape))
                         for k, v in st.items()}
-        g = self.param_groups[0]
-        g.update(lr=float(groups[0]["lr"]), betas=tuple(groups[0]["betas"]), eps=float(groups[0]["eps"]))
+        # only the moments and the step: lr, betas and eps stay as configured (a resumed run must not silently
+        # take the hyperparameters of the run that saved the state)
         self.state = state
 
 

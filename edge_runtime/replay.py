@@ -50,7 +50,9 @@ def replay(uri: str, methods: list[MethodSpec], factory: BackendFactory, *, tria
     from tqdm import tqdm
 
     from adapters import open_source
+    from adapters.source import require_recorded
 
+    require_recorded(uri, "replay needs a recording with ground truth")
     rows: list[dict[str, Any]] = []
     panel: dict[str, Any] = {}
     n_frames = 0

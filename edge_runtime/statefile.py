@@ -3,12 +3,14 @@ corrupt or mismatched. Used for the runtime's `--state FILE` and for training ch
 from __future__ import annotations
 
 import json
+import os
+import time
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from adapters.atomic import atomic_path
+from adapters.atomic import atomic_path, fsync_dir
 from adapters.errors import KitError
 
 FORMAT = "proxytta-state/1"
@@ -63,8 +65,31 @@ def load_state(path: str | Path, expect: dict[str, Any] | None = None) -> tuple[
         raise StateError(f"{path}: corrupt state file ({type(exc).__name__}: {str(exc)[:80]})") from None
     if header.get("format") != FORMAT:
         raise StateError(f"{path}: not a proxytta state file (format {header.get('format')!r}, expected {FORMAT!r})")
-    meta = json.loads(header.get("meta", "{}"))
-    for key, want in (expect or {}).items():
+    try:
+        meta = json.loads(header.get("meta", "{}"))
+    except ValueError:
+        raise StateError(f"{path}: corrupt state file (its metadata is not JSON)") from None
+    check_identity(path, meta, expect or {})
+    return tensors, meta
+
+
+def check_identity(path: str | Path, meta: dict[str, Any], expect: dict[str, Any]) -> None:
+    """StateError unless every key of `expect` has the same value in the file's metadata."""
+    for key, want in expect.items():
         if meta.get(key) != want:
             raise StateError(f"{path}: state was saved for {key}={meta.get(key)!r}, this run has {key}={want!r}")
-    return tensors, meta
+
+
+def move_aside(path: str | Path) -> Path:
+    """Rename a refused state file to NAME.rejected-YYYYmmdd-HHMMSS (never overwriting an earlier one), so the
+    next save cannot destroy a state the user may still want; returns the new path."""
+    path = Path(path)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    target = path.with_name(f"{path.name}.rejected-{stamp}")
+    k = 1
+    while target.exists():
+        target = path.with_name(f"{path.name}.rejected-{stamp}-{k}")
+        k += 1
+    os.replace(path, target)
+    fsync_dir(path.parent)
+    return target

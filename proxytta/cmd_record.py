@@ -1,9 +1,12 @@
-"""`proxytta record`: write any source to the kit's `folder:` format; Ctrl-C ends cleanly."""
+"""`proxytta record`: write any source to the kit's `folder:` format; Ctrl-C / SIGTERM ends cleanly (a second
+signal at once)."""
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
+from typing import Any
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -14,27 +17,42 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from adapters import open_source
+    from adapters.errors import KitError
     from adapters.recording import RecordingWriter
 
-    stop = {"flag": False}
+    if args.frames is not None and args.frames < 1:
+        raise KitError(f"--frames must be ≥ 1, got {args.frames}")
+    state: dict[str, Any] = {"stopped": False, "source": None}
 
-    def _stop(signum, _frame):
-        stop["flag"] = True
+    def _stop(signum: int, _frame: Any) -> None:
+        if state["stopped"]:
+            os.write(2, f"proxytta record: second {signal.Signals(signum).name}: exiting at once\n".encode())
+            os._exit(128 + signum)
+        state["stopped"] = True
+        if state["source"] is not None:
+            state["source"].stop()  # a source waiting for its sensor returns within a fraction of a second
 
-    old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
-    source = open_source(args.source)
+    old: dict[int, Any] = {}
     n = 0
     try:
-        with RecordingWriter(args.out, sensor_meta={"source": args.source}) as writer:
-            for frame in source:
-                writer.write(frame)
-                n += 1
-                if stop["flag"] or (args.frames and n >= args.frames):
-                    break
-                if n % 30 == 0:
-                    print(f"recorded {n} frames", file=sys.stderr, flush=True)
+        for s in (signal.SIGINT, signal.SIGTERM):
+            old[s] = signal.signal(s, _stop)
+        source = state["source"] = open_source(args.source)
+        try:
+            # frames are encoded and written on the writer's thread; `block`: every frame is kept
+            with RecordingWriter(args.out, sensor_meta={"source": args.source}, background=True, block=True) as w:
+                for frame in source:
+                    if state["stopped"]:
+                        break
+                    w.write(frame)
+                    n += 1
+                    if args.frames and n >= args.frames:
+                        break
+                    if n % 30 == 0:
+                        print(f"recorded {n} frames", file=sys.stderr, flush=True)
+        finally:
+            source.close()
     finally:
-        source.close()
         for s, h in old.items():
             signal.signal(s, h)
     print(f"recorded {n} frames to {args.out}; replay: proxytta replay --data folder:{args.out}")

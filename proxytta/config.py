@@ -1,5 +1,6 @@
 """The TOML config of `proxytta run` (deploy/config.example.toml): every option `run` takes, checked before
-any device is opened; a wrong key or type is refused with its line."""
+any device is opened; a wrong key, type or out-of-range value is refused with its line. The schema is
+edge_runtime.run_options' declaration (types, ranges, choices), not a copy of it."""
 from __future__ import annotations
 
 import re
@@ -8,19 +9,6 @@ from pathlib import Path
 from typing import Any
 
 from adapters.errors import KitError
-
-# section -> key -> accepted types
-SCHEMA: dict[str, dict[str, tuple[type, ...]]] = {
-    "run": {"bundle": (str,), "source": (str,), "method": (str,), "mode": (str,), "threads": (int,),
-            "providers": (str,), "budget_ms": (int, float), "precision": (str,), "state": (str,),
-            "state_every": (int,), "record": (str,), "predictions": (str,), "preview": (str,), "frames": (int,),
-            "status_every_s": (int, float)},
-    "method": {"lr": (int, float), "inner_iter": (int,), "w_z": (int, float), "w_sm": (int, float),
-               "w_proxy": (int, float)},
-    "guard": {"enabled": (bool,), "window": (int,), "warmup": (int,), "loss_factor": (int, float),
-              "collapse_std_m": (int, float), "collapse_bound_frac": (int, float)},
-}
-CHOICES = {("run", "mode"): ("adapt-then-predict", "low-latency"), ("run", "precision"): ("fp32", "fp16", "int8")}
 
 
 class ConfigError(KitError):
@@ -42,6 +30,8 @@ def _line_of(text: str, section: str, key: str | None) -> int:
 
 
 def load_config(path: str | Path) -> dict[str, dict[str, Any]]:
+    from edge_runtime.run_options import BY_SECTION
+
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"{path}: no such config file")
@@ -51,19 +41,15 @@ def load_config(path: str | Path) -> dict[str, dict[str, Any]]:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
     for section, values in data.items():
-        if section not in SCHEMA or not isinstance(values, dict):
+        if section not in BY_SECTION or not isinstance(values, dict):
             raise ConfigError(f"{path}:{_line_of(text, section, None)}: unknown section [{section}] "
-                              f"(known: {', '.join('[' + s + ']' for s in SCHEMA)})")
+                              f"(known: {', '.join('[' + s + ']' for s in BY_SECTION)})")
+        known = {k: o for k, o in BY_SECTION[section].items() if o.toml}
         for key, value in values.items():
             line = _line_of(text, section, key)
-            if key not in SCHEMA[section]:
-                raise ConfigError(f"{path}:{line}: unknown key '{key}' in [{section}] "
-                                  f"(known: {', '.join(SCHEMA[section])})")
-            types = SCHEMA[section][key]
-            if not isinstance(value, types) or (isinstance(value, bool) and bool not in types):
-                want = " or ".join(t.__name__ for t in types)
-                raise ConfigError(f"{path}:{line}: [{section}] {key} must be {want}, got {type(value).__name__} {value!r}")
-            choices = CHOICES.get((section, key))
-            if choices and value not in choices:
-                raise ConfigError(f"{path}:{line}: [{section}] {key} must be one of {', '.join(choices)}, got {value!r}")
+            if key not in known:
+                raise ConfigError(f"{path}:{line}: unknown key '{key}' in [{section}] (known: {', '.join(known)})")
+            why = known[key].problem(value)
+            if why:
+                raise ConfigError(f"{path}:{line}: [{section}] {key} {why}")
     return data

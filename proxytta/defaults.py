@@ -13,27 +13,32 @@ SAMPLE_STREAM = "synthetic:indoor?shift=fog&strength=0.6&frames=30&seed=2024"
 
 
 def add_engine_arguments(p: argparse.ArgumentParser, with_defaults: bool = True) -> None:
-    """`with_defaults=False` leaves unset options as None, so a config file can fill them in."""
-    p.add_argument("--mode", choices=("adapt-then-predict", "low-latency"),
-                   default="adapt-then-predict" if with_defaults else None,
-                   help="adapt-then-predict (the paper's protocol) or low-latency (use the last step's forward "
-                        "pass as the prediction: no extra pass)")
-    p.add_argument("--threads", type=int, default=None, help="intra-op threads for onnxruntime and torch")
-    p.add_argument("--providers", default=None, help="onnxruntime execution providers, comma-separated "
-                   "(default CPUExecutionProvider; e.g. CUDAExecutionProvider,CPUExecutionProvider)")
-    p.add_argument("--budget-ms", type=float, default=None, help="frame deadline: skip or shorten adaptation "
-                   "to hold it")
-    p.add_argument("--precision", choices=("fp32", "fp16", "int8"), default="fp32" if with_defaults else None,
-                   help="precision of the predict graph (fp16/int8 need a bundle exported with them)")
+    """The engine options replay and bench share with run, from run's declaration (edge_runtime.run_options).
+    `with_defaults=False` leaves unset options as None, so a config file can fill them in."""
+    from edge_runtime.run_options import ENGINE_OPTIONS, add_arguments
+
+    add_arguments(p, ENGINE_OPTIONS, section="run", defaults=with_defaults)
 
 
 def add_method_arguments(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("method overrides (default: the bundle's presets)")
-    g.add_argument("--lr", type=float, default=None, help="Adam learning rate")
-    g.add_argument("--inner-iter", type=int, default=None, help="adaptation steps per frame")
-    g.add_argument("--w-z", type=float, default=None, help="weight of the sparse-depth loss ℓz")
-    g.add_argument("--w-sm", type=float, default=None, help="weight of the smoothness loss ℓsm")
-    g.add_argument("--w-proxy", type=float, default=None, help="weight of the proxy loss")
+    from edge_runtime.run_options import add_arguments
+
+    add_arguments(p, section="method", group="method overrides (default: the bundle's presets)")
+
+
+def check_engine_arguments(args: argparse.Namespace) -> None:
+    """Range-check the engine and method flags (a one-line error naming the flag, e.g. --threads 0)."""
+    from edge_runtime.run_options import ENGINE_OPTIONS, check
+
+    for name in ENGINE_OPTIONS:
+        if getattr(args, name, None) is not None:
+            check("run", name, getattr(args, name), "--" + name.replace("_", "-"))
+    for name in METHOD_OVERRIDES:
+        if getattr(args, name, None) is not None:
+            check("method", name, getattr(args, name), "--" + name.replace("_", "-"))
+
+
+METHOD_OVERRIDES = ("lr", "inner_iter", "w_z", "w_sm", "w_proxy")
 
 
 def set_threads(threads: int | None) -> None:
@@ -43,21 +48,21 @@ def set_threads(threads: int | None) -> None:
         torch.set_num_threads(threads)
 
 
-def resolve_methods(bundle: Any, names: str, args: argparse.Namespace, presets: dict | None = None) -> list:
-    """`presets` (edge_runtime.presets.load_presets of a --presets FILE) replace the bundle's of the same name."""
-    from edge_runtime.methods import get_method, method_table, methods_from_manifest
+def resolve_methods(bundle: Any, names: str, args: argparse.Namespace, presets: Any = None) -> list:
+    """The named methods with the command line's overrides; `presets`: a preset file's path or its loaded
+    {name: MethodSpec} table, over the bundle's presets."""
+    from edge_runtime.run_options import resolve_method
 
-    table = methods_from_manifest(bundle.manifest["presets"]) if bundle.manifest.get("presets") else \
-        method_table(bundle.manifest["profile"]["name"])
-    table = {**table, **(presets or {})}
-    overrides = dict(lr=args.lr, inner_iter=args.inner_iter, w_z=args.w_z, w_sm=args.w_sm, w_proxy=args.w_proxy)
-    return [get_method(n.strip(), table=table).with_overrides(**(overrides if n.strip() != "none" else {}))
-            for n in names.split(",") if n.strip()]
+    check_engine_arguments(args)
+    overrides = {k: getattr(args, k, None) for k in METHOD_OVERRIDES}
+    overrides = {k: v for k, v in overrides.items() if v is not None}
+    return [resolve_method(bundle, n, overrides, presets) for n in names.split(",") if n.strip()]
 
 
 def engine_factory(bundle: Any, args: argparse.Namespace):
     from edge_runtime.engine import Engine
 
+    check_engine_arguments(args)
     providers = args.providers.split(",") if args.providers else None
 
     def make(method, trial: int):

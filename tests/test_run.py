@@ -1,6 +1,9 @@
-"""`proxytta run` end to end on a video paired with an LD06 stream over a pty, `record` → `replay`, and the config."""
+"""`proxytta run` end to end on a video paired with an LD06 stream over a pty, `record` → `replay`, the config and
+its ranges, and the one-line errors of run, replay and the bench worker."""
 import json
 import os
+import subprocess
+import sys
 import threading
 import time
 import tty
@@ -27,15 +30,19 @@ def lidar_turn() -> bytes:
     return out
 
 
-@pytest.fixture
-def video(tmp_path):
-    path = tmp_path / "clip.avi"
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (320, 240))
+def write_clip(path, frames: int, width: int, height: int, blur: int = 9):
+    """A small MJPG video of blurred noise (textured frames, so the network has something to see)."""
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (width, height))
     rng = np.random.default_rng(0)
-    for _ in range(6):
-        writer.write(cv2.GaussianBlur(rng.integers(0, 255, (240, 320, 3), dtype=np.uint8), (9, 9), 3))
+    for _ in range(frames):
+        writer.write(cv2.GaussianBlur(rng.integers(0, 255, (height, width, 3), dtype=np.uint8), (blur, blur), 3))
     writer.release()
     return path
+
+
+@pytest.fixture
+def video(tmp_path):
+    return write_clip(tmp_path / "clip.avi", 6, 320, 240)
 
 
 @pytest.fixture
@@ -108,6 +115,12 @@ def test_record_then_replay_round_trip(tiny_bundle, tmp_path, capsys):
     ('[run]\nsource = "cam:0"\n\n[guard]\nloss_factor = "big"\n', "config.toml:5: [guard] loss_factor must be int or float"),
     ('[run]\nmode = "fast"\n', "config.toml:2: [run] mode must be one of"),
     ('[sensors]\nx = 1\n', "config.toml:1: unknown section [sensors]"),
+    # ranges, not only types
+    ('[method]\ninner_iter = -1\n', "config.toml:2: [method] inner_iter must be ≥ 0, got -1"),
+    ('[method]\nlr = -1.0\n', "config.toml:2: [method] lr must be > 0, got -1.0"),
+    ('[run]\nsource = "cam:0"\nthreads = 0\n', "config.toml:3: [run] threads must be ≥ 1, got 0"),
+    ('[run]\nstate_every = 0\n', "config.toml:2: [run] state_every must be ≥ 1, got 0"),
+    ('[guard]\ncollapse_bound_frac = 1.5\n', "config.toml:2: [guard] collapse_bound_frac must be > 0 and ≤ 1"),
 ])
 def test_bad_config_is_refused_with_its_line_before_any_device(tmp_path, capsys, text, expect):
     cfg = tmp_path / "config.toml"
@@ -123,3 +136,54 @@ def test_example_config_is_valid():
 
     cfg = load_config(DEFAULT_BUNDLE.parents[1] / "deploy" / "config.example.toml")
     assert cfg["run"]["method"] == "proxytta-fast"
+
+
+@pytest.mark.parametrize("argv, expect", [
+    (["--state-every", "0"], "--state-every must be ≥ 1, got 0"),
+    (["--threads", "0"], "--threads must be ≥ 1, got 0"),
+    (["--lr", "-1"], "--lr must be > 0, got -1.0"),
+    (["--inner-iter", "-1"], "--inner-iter must be ≥ 0, got -1"),
+    (["--max-failures", "0"], "--max-failures must be ≥ 1, got 0"),
+])
+def test_run_flags_out_of_range_are_one_line(capsys, argv, expect):
+    assert main(["run", "--source", "cam:99", *argv]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and expect in err[0] and "Traceback" not in err[0]
+
+
+def test_example_config_is_generated_from_the_declaration():
+    from edge_runtime.run_options import OPTIONS, render_config_example
+
+    text = (DEFAULT_BUNDLE.parents[1] / "deploy" / "config.example.toml").read_text()
+    assert text == render_config_example(), "regenerate: python -m edge_runtime.run_options > deploy/config.example.toml"
+    for opt in OPTIONS:  # every option is in the example and (when it has one) in `run --help`
+        assert (f"{opt.name} = " in text) == opt.toml
+    helptext = subprocess.run([sys.executable, "-m", "proxytta.cli", "run", "--help"],
+                                            capture_output=True, text=True, check=True).stdout
+    assert all(o.flag in helptext for o in OPTIONS if o.cli)
+
+
+def test_source_that_fails_to_open_restores_the_signal_handlers(tiny_bundle, capsys):
+    import signal
+
+    before = (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM))
+    assert main(["run", "--bundle", str(tiny_bundle), "--source", "tum:/nonexistent/folder"]) == 1
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("proxytta run: error:") and "does not exist" in err[-1]
+
+
+def test_replay_of_a_live_source_and_zero_frames_are_one_line(tiny_bundle, capsys):
+    assert main(["replay", "--bundle", str(tiny_bundle), "--data", "cam:0", "--quiet"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "'cam:0' is a live sensor; replay needs a recording with ground truth" in err[0]
+    assert main(["replay", "--bundle", str(tiny_bundle), "--frames", "0", "--quiet"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--frames must be at least 1, got 0" in err[0]
+
+
+def test_bench_worker_unknown_method_is_one_line(tiny_bundle):
+    out = subprocess.run([sys.executable, "-m", "edge_runtime.bench", "--bundle", str(tiny_bundle),
+                                        "--method", "nope"], capture_output=True, text=True)
+    err = out.stderr.strip().splitlines()
+    assert out.returncode == 1 and len(err) == 1 and "unknown method 'nope'" in err[0]

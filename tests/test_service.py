@@ -1,0 +1,229 @@
+"""The device service under faults, with real parts: a camera (a video file behind a /dev path, read by OpenCV)
+that disappears, SIGTERM to a real `proxytta run` process, real onnxruntime sessions raising their own
+exceptions, an LD06 byte stream with garbage over a pty, state files resumed, refused and killed mid-write."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from edge_runtime.run_options import RunOptions
+from edge_runtime.service import Service, ServiceError
+from tests.test_run import T_BELOW, lidar_turn, write_clip
+
+REPO = Path(__file__).resolve().parents[1]
+STREAM = "synthetic:indoor?frames={n}&size=48x64&sparse=uniform:0.02&seed=5"
+
+
+def options(bundle: Path, **run) -> RunOptions:
+    opts = RunOptions.defaults()
+    opts.run.update(bundle=str(bundle), status_every_s=60.0, **run)
+    return opts
+
+
+def quiet_service(opts: RunOptions, **kw) -> tuple[Service, list[str]]:
+    lines: list[str] = []
+    return Service(opts, out=lines.append, err=lines.append, **kw), lines
+
+
+@pytest.fixture
+def shm_video():
+    """A video file under /dev/shm: a `cam:/dev/...` path is a live camera to the kit, and OpenCV opens the file
+    behind it, so a real VideoCapture delivers frames, fails at the end and is reopened like a replugged camera."""
+    path = write_clip(Path("/dev/shm") / f"proxytta-test-{uuid.uuid4().hex[:8]}.avi", 8, 64, 48, blur=5)
+    yield path
+    for p in (path, path.with_suffix(".gone")):
+        if p.exists():
+            p.unlink()
+
+
+def test_sigterm_while_the_source_blocks_exits_within_5_s_with_the_state_saved(tiny_bundle, shm_video, tmp_path):
+    state = tmp_path / "state.safetensors"
+    cmd = [sys.executable, "-m", "proxytta.cli", "run", "--bundle", str(tiny_bundle), "--source",
+           f"cam:{shm_video}?fx=60&timeout=1", "--state", str(state), "--state-every", "100000",
+           "--status-every-s", "0.01", "--method", "lz"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+    try:
+        deadline = time.monotonic() + 120
+        line = ""
+        while "[1 frames]" not in line and time.monotonic() < deadline:  # it adapts on the camera's frames
+            line = proc.stdout.readline()
+            assert line or proc.poll() is None, proc.stderr.read()
+        assert "[1 frames]" in line
+        shm_video.rename(shm_video.with_suffix(".gone"))  # the camera is gone: the source waits for it, forever
+        time.sleep(2.0)
+        assert proc.poll() is None
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=30)
+        elapsed = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    assert elapsed < 5.0, f"took {elapsed:.1f} s to stop"
+    assert f"state saved: {state}" in err and "stopped: SIGTERM received" in out
+    from safetensors import safe_open
+
+    with safe_open(str(state), framework="pt") as fh:
+        meta = json.loads(fh.metadata()["meta"])
+    assert meta["method"] == "lz" and meta["frames"] >= 1
+
+
+def _ort_error_session(bundle_dir: Path):
+    """A real onnxruntime session that fails on this bundle's frames: the encoder of the shipped 240×320
+    bundle, fed 48×64 inputs, raises onnxruntime's own InvalidArgument (which derives from Exception only)."""
+    from edge_runtime.bundle import load_bundle
+
+    big = load_bundle(REPO / "bundles" / "default")
+    return big.session(big.manifest["variants"]["fast"]["graphs"]["encode"])
+
+
+def test_onnxruntime_errors_are_counted_and_n_in_a_row_end_the_run_non_zero(tiny_bundle, tmp_path):
+    from onnxruntime.capi.onnxruntime_pybind11_state import InvalidArgument
+
+    state = tmp_path / "state.safetensors"
+    opts = options(tiny_bundle, source=STREAM.format(n=40), state=str(state), max_failures=3, method="lz")
+    seen: list[type] = []
+
+    def on_frame(n, frame, result):
+        if n == 2:  # from the fourth frame on, every encode fails inside onnxruntime
+            service.engine.encode = _ort_error_session(tiny_bundle)
+
+    service, lines = quiet_service(opts, on_frame=on_frame, on_error=lambda n, exc: seen.append(type(exc)))
+    with pytest.raises(ServiceError, match="3 frames in a row failed .*InvalidArgument"):
+        service.run()
+    assert seen == [InvalidArgument] * 3
+    assert service.processed == 3 and service.failures == 3
+    assert state.is_file() and any(l.startswith("state saved") for l in lines)
+
+
+def test_intermittent_onnxruntime_errors_are_counted_and_the_run_goes_on(tiny_bundle):
+    opts = options(tiny_bundle, source=STREAM.format(n=8), max_failures=3, method="lz")
+    good = {}
+
+    def on_frame(n, frame, result):
+        if n == 1:
+            good["encode"] = service.engine.encode
+            service.engine.encode = _ort_error_session(tiny_bundle)
+
+    def on_error(n, exc):
+        if service.consecutive_failures == 2:  # two in a row, then the session works again
+            service.engine.encode = good["encode"]
+
+    service, lines = quiet_service(opts, on_frame=on_frame, on_error=on_error)
+    assert service.run() == 0
+    assert (service.received, service.processed, service.failures) == (8, 6, 2)
+    assert sum("failed (InvalidArgument" in l for l in lines) == 2
+    assert "done: 6 frames" in lines[-1] and "2 failed frames" in lines[-1]
+
+
+def test_garbage_and_truncated_lidar_packets_are_counted_without_a_crash(tiny_bundle, tmp_path):
+    """A camera paired with an LD06 over a real pty whose byte stream carries noise, cut packets and bad CRCs."""
+    import threading
+    import tty
+
+    video = write_clip(tmp_path / "clip.avi", 12, 64, 48, blur=5)
+    ext = tmp_path / "T.json"
+    ext.write_text(json.dumps({"T_cam_from_sensor": T_BELOW}))
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    stop = threading.Event()
+    rng = np.random.default_rng(3)
+
+    def feed():
+        turn = lidar_turn()
+        while not stop.is_set():
+            bad = bytearray(turn[:47])
+            bad[20] ^= 0xFF  # a packet with a wrong CRC
+            junk = rng.integers(0, 256, 64, dtype=np.uint8).tobytes()
+            os.write(master, junk + turn[:30] + bytes(bad) + turn)  # noise, a cut packet, a bad one, a good turn
+            time.sleep(0.05)
+
+    th = threading.Thread(target=feed, daemon=True)
+    th.start()
+    try:
+        uri = f"cam:{video}?fx=60+serial://{os.ttyname(slave)}?model=ld06&extrinsics={ext}&tolerance=5"
+        service, _ = quiet_service(options(tiny_bundle, source=uri, method="lz"))
+        stats = {}
+        service.on_frame = lambda n, f, r: stats.update(service.source.ranges.stats)
+        assert service.run() == 0
+    finally:
+        stop.set()
+        th.join(1)
+        os.close(master)
+        os.close(slave)
+    assert service.processed == 12 and service.failures == 0
+    assert stats["bad_checksum"] > 0 and stats["discarded_bytes"] > 64 and stats["scans"] > 0
+
+
+def test_resume_keeps_the_configured_lr_and_restores_moments_and_step(tiny_bundle, tmp_path):
+    from edge_runtime.statefile import load_state
+
+    state = tmp_path / "state.safetensors"
+    first, _ = quiet_service(options(tiny_bundle, source=STREAM.format(n=3), state=str(state), method="lz"))
+    first.run()
+    saved, _ = load_state(state)
+    opts = options(tiny_bundle, source=STREAM.format(n=3), state=str(state), method="lz")
+    opts.overrides["lr"] = 1e-3
+    second, lines = quiet_service(opts)
+    engine = second.build_engine()
+    assert engine.optimizer.param_groups[0]["lr"] == 1e-3  # not the saved 2e-4
+    assert any("keeping the configured lr 0.001 (the state had 0.0002)" in l for l in lines)
+    st = engine.optimizer.state[0]
+    assert st["step"].item() == 9  # 3 frames × 3 steps
+    np.testing.assert_array_equal(st["exp_avg"].numpy(), saved["opt.0.exp_avg"].numpy().reshape(st["exp_avg"].shape))
+
+
+@pytest.mark.parametrize("damage", ["other-method", "corrupt"])
+def test_a_refused_state_file_is_moved_aside_never_overwritten(tiny_bundle, tmp_path, damage):
+    state = tmp_path / "state.safetensors"
+    first, _ = quiet_service(options(tiny_bundle, source=STREAM.format(n=2), state=str(state), method="lz"))
+    first.run()
+    if damage == "corrupt":
+        state.write_bytes(state.read_bytes()[:100])
+    original = state.read_bytes()
+    method = "lz-lsm" if damage == "other-method" else "lz"
+    second, lines = quiet_service(options(tiny_bundle, source=STREAM.format(n=2), state=str(state), method=method))
+    assert second.run() == 0
+    aside = list(tmp_path.glob("state.safetensors.rejected-*"))
+    assert len(aside) == 1 and aside[0].read_bytes() == original
+    want = "saved by method 'lz', this run uses 'lz-lsm'" if damage == "other-method" else "corrupt state file"
+    assert any(want in l and aside[0].name in l for l in lines)
+    assert state.is_file() and state.read_bytes() != original  # the new run's own state
+
+
+def test_kill_9_during_a_state_write_leaves_the_previous_state_intact(tmp_path):
+    """SIGKILL a process that saves a large state again and again; the file always holds one complete save."""
+    from adapters.atomic import remove_stale_temps
+    from edge_runtime.statefile import load_state
+
+    path = tmp_path / "state.safetensors"
+    code = f"""
+import torch
+from edge_runtime.statefile import save_state
+v = 0
+while True:
+    save_state({str(path)!r}, {{"w": torch.full((4_000_000,), float(v))}}, {{"version": v}})
+    v += 1
+"""
+    for attempt in range(4):
+        proc = subprocess.Popen([sys.executable, "-c", code], cwd=REPO)
+        deadline = time.monotonic() + 60
+        while not path.exists() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.15 + 0.1 * attempt)  # somewhere inside a later write
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        tensors, meta = load_state(path)
+        assert float(tensors["w"][0]) == float(tensors["w"][-1]) == meta["version"]
+        remove_stale_temps(path)
+        assert not list(tmp_path.glob(".state.safetensors.*.tmp"))
