@@ -84,3 +84,125 @@ def test_replay_refuses_unknown_method_in_one_line(tiny_bundle, capsys):
     assert main(["replay", "--bundle", str(tiny_bundle), "--data", TINY_STREAM, "--methods", "tent"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "unknown method 'tent'" in err[0]
+
+
+SHORT = TINY_STREAM.replace("frames=6", "frames=3")
+
+
+def test_replay_corruptions_report_mce_mrr_beside_the_fill_baselines(tiny_bundle, tmp_path, capsys):
+    import csv
+
+    report = tmp_path / "report"
+    lines, res = _replay(capsys, "--bundle", str(tiny_bundle), "--data", SHORT, "--trials", "1",
+                         "--methods", "none,nearest,linear,lz-lsm", "--corruptions", "fog:3,gaussian_noise:2",
+                         "--report", str(report))
+    assert list(res["methods"]) == ["none", "nearest", "linear", "lz-lsm"]  # the clean run, its documented shape
+    assert res["methods"]["none"]["mae_mm"]["mean"] > 0
+    assert set(res["corruptions"]) == {"fog:3", "gaussian_noise:2"}
+    fog = res["corruptions"]["fog:3"]
+    assert fog["corrupt"] == "fog:3" and fog["frames"] == 3
+    rob = res["robustness"]
+    assert rob["reference"] == "none" and rob["corruptions"] == ["fog:3", "gaussian_noise:2"]
+    assert rob["methods"]["none"]["mce"] == pytest.approx(100.0)
+    for fill in ("nearest", "linear"):  # the sparse input is a separate sensor's: fills do not see the image
+        assert rob["methods"][fill]["mrr"] == pytest.approx(100.0)
+        for c in rob["corruptions"]:
+            ce = res["corruptions"][c]["methods"][fill]["mae_mm"]["mean"] / \
+                res["corruptions"][c]["methods"]["none"]["mae_mm"]["mean"] * 100
+            assert rob["methods"][fill]["ce"][c] == pytest.approx(ce)
+    assert any("mCE" in line for line in lines) and any(line.startswith("nearest") for line in lines)
+    assert "mCE" in (report / "report.md").read_text()
+    with open(report / "frames.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 3 * 4 * 3  # conditions × methods × frames
+    assert {r["corruption"] for r in rows} == {"clean", "fog:3", "gaussian_noise:2"}
+    # the corrupted image reaches the method: ℓsm's edge weights come from it
+    sm = {(r["corruption"], r["frame"]): r["loss_sm"] for r in rows if r["method"] == "lz-lsm"}
+    assert all(sm[("fog:3", f)] != sm[("clean", f)] for f in ("0", "1", "2"))
+    # the baseline row is the fill itself, scored like the network
+    from adapters import open_source
+    from edge_runtime.baselines import nearest_fill
+    from edge_runtime.metrics import depth_metrics
+
+    frame = open_source(SHORT, size="48x64", trial=0)[1]
+    row = next(r for r in rows if r["method"] == "nearest" and r["corruption"] == "clean" and r["frame"] == "1")
+    assert float(row["mae_mm"]) == pytest.approx(depth_metrics(nearest_fill(frame.sparse), frame.gt, 0.2, 5.0)["mae_mm"])
+    # no model folder for the tiny bundle: the embedding figure says why it is absent
+    assert "Proxy-embedding figure not drawn" in (report / "report.md").read_text()
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--methods", "lz-lsm", "--corruptions", "fog:3"], "must include 'none'"),
+    (["--methods", "none", "--corruptions", "fog:9"], "severity 1-5"),
+    (["--methods", "none", "--corruptions", "smog:2"], "unknown corruption 'smog'"),
+])
+def test_replay_refuses_bad_corruption_options_in_one_line(tiny_bundle, capsys, args, message):
+    assert main(["replay", "--bundle", str(tiny_bundle), "--data", SHORT, "--quiet", *args]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
+
+
+def test_robustness_by_hand():
+    from edge_runtime.replay import robustness
+
+    def mae(x):
+        return {"mae_mm": {"mean": x, "std": 0.0}}
+
+    clean = {"none": mae(50.0), "tta": mae(45.0)}
+    corrupted = {"fog:3": {"none": mae(100.0), "tta": mae(80.0)}, "dark:3": {"none": mae(60.0), "tta": mae(66.0)}}
+    rob = robustness(clean, corrupted)
+    t = rob["methods"]["tta"]
+    assert t["ce"] == pytest.approx({"fog:3": 80.0, "dark:3": 110.0})
+    assert t["mce"] == pytest.approx(95.0)
+    assert t["rr"] == pytest.approx({"fog:3": 100 * 45 / 80, "dark:3": 100 * 45 / 66})
+    assert t["mrr"] == pytest.approx((100 * 45 / 80 + 100 * 45 / 66) / 2)
+    assert t["mean_corrupted"] == pytest.approx(73.0)
+    assert rob["methods"]["none"]["mce"] == pytest.approx(100.0)
+    with pytest.raises(ValueError, match="reference"):
+        robustness({"tta": mae(1.0)}, {"fog:3": {"tta": mae(2.0)}})
+
+
+def test_monitor_faithfulness_by_hand():
+    from edge_runtime.replay import monitor_faithfulness
+
+    rows = []
+    for f, (true, none, held, held_src) in enumerate([(40, 50, 42, 51), (60, 55, 61, 54), (50, 50, 52, 53), (70, 60, 69, 58)]):
+        rows.append({"method": "none", "trial": 0, "frame": f, "mae_mm": none})
+        rows.append({"method": "tta", "trial": 0, "frame": f, "mae_mm": true, "heldout_err_adapted_mm": held,
+                     "heldout_err_source_mm": held_src, "heldout_points": 30})
+    rows.append({"method": "tta", "trial": 0, "frame": 9, "mae_mm": 1.0})  # not a probe frame: not counted
+    got = monitor_faithfulness(rows, "tta")
+    assert got["probes"] == 4
+    assert got["r_error"] == pytest.approx(np.corrcoef([42, 61, 52, 69], [40, 60, 50, 70])[0, 1])
+    gain_held, gain_true = [42 - 51, 61 - 54, 52 - 53, 69 - 58], [40 - 50, 60 - 55, 0, 70 - 60]
+    assert got["r_gain"] == pytest.approx(np.corrcoef(gain_held, gain_true)[0, 1])
+    assert got["heldout_err_adapted_mm"] == pytest.approx(56.0)
+    assert monitor_faithfulness(rows, "none") is None
+
+
+def test_report_draws_the_proxy_embedding_figure_from_the_bundles_source_model(tiny_bundle, tmp_path, capsys):
+    from export.model import save_model
+
+    model, heads = tiny_model()
+    save_model(model, heads, tmp_path / "model")
+    report = tmp_path / "report"
+    _replay(capsys, "--bundle", str(tiny_bundle), "--data", SHORT, "--trials", "1", "--methods", "none,proxytta-fast",
+            "--model", str(tmp_path / "model"), "--lr", "1e-2", "--report", str(report))
+    emb = json.loads((report / "results.json").read_text())["embedding"]
+    assert emb["method"] == "proxytta-fast" and emb["frame"] == 2 and emb["pixels"] == 48  # every pixel of the 6×8 map
+    assert emb["cos_after"] != pytest.approx(emb["cos_before"], abs=1e-6)  # the adapted layer moved the vectors
+    assert (report / "embeddings.png").stat().st_size > 10_000
+    assert "t-SNE" in (report / "report.md").read_text()
+
+
+def test_tsne_keeps_each_sets_points_apart_when_they_differ():
+    from edge_runtime.report import tsne_2d
+
+    g = np.random.default_rng(0)
+    a = g.normal(size=(40, 8)) + np.eye(8)[0] * 6  # two well-separated directions
+    b = g.normal(size=(40, 8)) - np.eye(8)[0] * 6
+    pts = tsne_2d({"a": a, "b": b})
+    assert pts["a"].shape == (40, 2) and pts["b"].shape == (40, 2)
+    between = np.linalg.norm(pts["a"].mean(0) - pts["b"].mean(0))
+    within = np.linalg.norm(pts["a"] - pts["a"].mean(0), axis=1).mean()
+    assert between > 2 * within
