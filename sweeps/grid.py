@@ -136,13 +136,15 @@ def check_values(values: dict[str, list[Any]]) -> None:
 
 
 def parse_corruption(text: str) -> str | None:
-    """'none' → None; 'NAME:SEVERITY' (severity 1-5) → itself; anything else is refused."""
+    """'none' → None; 'NAME:SEVERITY' → its canonical spelling (adapters.corruptions); anything else is refused."""
+    from adapters.corruptions import Corruption
+
     if text in ("none", ""):
         return None
-    m = re.fullmatch(r"([a-z][a-z0-9_-]*):([1-5])", text)
-    if not m:
-        raise GridError(f"corruption '{text}' must be NAME:SEVERITY with a severity 1-5 (e.g. fog:3), or none")
-    return text
+    try:
+        return str(Corruption.parse(text))
+    except ValueError as exc:
+        raise GridError(f"--corruptions '{text}': {exc}") from None
 
 
 def with_corruption(uri: str, corruption: str | None) -> str:

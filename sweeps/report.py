@@ -112,10 +112,15 @@ def plot_heatmaps(settings: dict[str, list[dict[str, Any]]], axes_keys: tuple[st
         im = ax.imshow(grid, cmap="viridis_r", aspect="auto", origin="lower")
         ax.set_xticks(range(len(xs)), [f"{x:g}" if isinstance(x, float) else str(x) for x in xs], fontsize=7)
         ax.set_yticks(range(len(ys)), [f"{y:g}" if isinstance(y, float) else str(y) for y in ys], fontsize=7)
+        lo, hi = np.nanmin(grid), np.nanmax(grid)
+        span = hi - lo
+        digits = 1 if not span or span >= 1 else min(4, 1 - int(np.floor(np.log10(span))))  # show what differs
         for i in range(len(ys)):
             for j in range(len(xs)):
                 if np.isfinite(grid[i, j]):
-                    ax.text(j, i, f"{grid[i, j]:.1f}", ha="center", va="center", fontsize=7, color="w")
+                    dark = span and (grid[i, j] - lo) / span > 0.5  # viridis_r: high errors are dark
+                    ax.text(j, i, f"{grid[i, j]:.{digits}f}", ha="center", va="center", fontsize=7,
+                            color="w" if dark else "k")
         ax.set_xlabel(a)
         ax.set_ylabel(b)
         ax.set_title(method, fontsize=9)

@@ -55,7 +55,15 @@ def connect(address: str | None, num_cpus: int | None) -> bool:
             hint = " (ray:// needs `pip install \"ray[client]\"`)" if address.startswith("ray://") else ""
             raise KitError(f"--address {address}: cannot connect to a Ray cluster: {str(exc).splitlines()[0]}{hint}") from None
     else:
-        ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING)
+        for attempt in (1, 2, 3):  # Ray gives its raylet a fixed 30 s to register, which a loaded machine can miss
+            try:
+                ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False,
+                         logging_level=logging.WARNING)
+                break
+            except Exception as exc:  # Ray raises a bare Exception for a node that timed out during start-up
+                ray.shutdown()
+                if attempt == 3:
+                    raise KitError(f"cannot start a local Ray instance: {str(exc).splitlines()[0]}") from None
     return True
 
 

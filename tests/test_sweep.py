@@ -13,6 +13,7 @@ import pytest
 
 from edge_runtime.metrics import METRICS
 from proxytta.cli import main
+from sweeps.runner import connect
 from sweeps.grid import Grid, GridError, applies, expand, load_grid_file, with_corruption
 from tests.conftest import TINY_STREAM
 
@@ -21,8 +22,9 @@ REPO = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def ray_local():
-    ray = pytest.importorskip("ray")
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="WARNING")
+    import ray  # the [sweep] extra; the README setup installs it
+
+    connect(None, 2)  # a local instance, 2 CPUs (with the start-up retry the command has)
     yield ray.get_runtime_context().gcs_address
     ray.shutdown()
 

@@ -8,6 +8,7 @@ import pytest
 from edge_runtime.bundle import load_bundle
 from edge_runtime.presets import PresetError, load_presets
 from proxytta.cli import main
+from sweeps.runner import connect
 from tests.conftest import TINY_STREAM
 
 OTHER = TINY_STREAM.replace("seed=5", "seed=6")
@@ -15,9 +16,10 @@ OTHER = TINY_STREAM.replace("seed=5", "seed=6")
 
 @pytest.fixture(scope="module")
 def sweep(tiny_bundle, tmp_path_factory):
-    ray = pytest.importorskip("ray")
+    import ray  # the [sweep] extra; the README setup installs it
+
     out = tmp_path_factory.mktemp("sweep") / "sw"
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="WARNING")
+    connect(None, 2)  # a local instance, 2 CPUs (with the start-up retry the command has)
     try:
         assert main(["sweep", "--bundle", str(tiny_bundle), "--out", str(out), "--data", f"{TINY_STREAM},{OTHER}",
                      "--methods", "none,proxytta-fast", "--lr", "1e-4,3e-3", "--trials", "1", "--quiet"]) == 0
