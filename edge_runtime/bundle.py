@@ -36,6 +36,9 @@ ADAPT_OUTPUTS = ("loss", *LOSS_TERMS, "depth", "grad_adapted_feature")  # + grad
 PREDICT_INPUTS = ("adapted_feature", *FEATURES)  # + bn.* (full)
 PREDICT_OUTPUTS = ("depth",)
 BN_PREFIX, GRAD_BN_PREFIX = "bn.", "grad_bn."
+# full variant (stream BatchNorm): running statistics and the frame-statistics weight in, frame statistics out
+BN_STAT_SUFFIXES = (".running_mean", ".running_var")
+BN_ALPHA, BN_BATCH_PREFIX = "bn.alpha", "bn_batch."
 
 _ROLES = {
     "rgb": "frame_rgb", "sparse": "frame_sparse", "image_feature": "image_feature",
@@ -51,15 +54,22 @@ ROLE_HELP = {
     "adapted_null_feature": "adaptation layer applied to null_feature", "proxy_target": "p_t (fixed target)",
     "loss_weight": "scalar loss weight / proxy cutoff (losses.combine)", "loss": "total loss",
     "loss_term": "one loss term", "depth": "dense depth, metres", "grad_adapted_feature": "dL/da",
-    "bn_affine": "decoder BatchNorm affine parameter (batch statistics)", "grad_bn_affine": "dL/d(BN affine)",
+    "bn_affine": "decoder BatchNorm affine parameter", "grad_bn_affine": "dL/d(BN affine)",
+    "bn_statistics": "decoder BatchNorm running mean/var (carried over the stream)",
+    "bn_alpha": "weight of the frame's statistics in every decoder BN (0 = running, 1 = the frame's)",
+    "bn_batch_statistics": "a decoder BN's statistics on this frame",
 }
 
 
 def role_of(name: str) -> str:
     if name.startswith(GRAD_BN_PREFIX):
         return "grad_bn_affine"
+    if name.startswith(BN_BATCH_PREFIX):
+        return "bn_batch_statistics"
+    if name == BN_ALPHA:
+        return "bn_alpha"
     if name.startswith(BN_PREFIX):
-        return "bn_affine"
+        return "bn_statistics" if name.endswith(BN_STAT_SUFFIXES) else "bn_affine"
     return _ROLES.get(name, "other")
 
 

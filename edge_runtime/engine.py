@@ -1,11 +1,22 @@
 """The edge engine: the frozen network forward and backward in onnxruntime, only the adaptation layer
-(and, for the full variant, the decoder BatchNorm affine tensors) in torch.
+(and, for the full variant, the decoder BatchNorm affine tensors and statistics) in torch.
 
-Per frame: `encode` once; the proxy target once (the stored null-image feature through the current layer);
-`inner_iter` steps of layer forward (torch) → `adapt_step` (onnxruntime: loss and ∂loss/∂a) →
-`a.backward(grad)` → Adam; then `predict` with the updated layer (adapt-then-predict), or the last step's
-depth (`low-latency`: no extra pass). Everything constant per bundle (sessions, null feature, the layer's
-graph) is built once; everything constant per frame (encoder features, loss masks, edge weights) once a frame.
+Per frame: `encode` once; then `inner_iter` steps of: the proxy target p_t (the stored null-image feature through
+the current layer, recomputed every step because the layer changes between steps, as in the reference and the
+official code) → layer forward (torch) → `adapt_step` (onnxruntime: loss and ∂loss/∂a) → `a.backward(grad)` →
+Adam; then `predict` with the updated layer (adapt-then-predict), or the last step's depth (`low-latency`: no
+extra pass). Everything constant per bundle (sessions, null feature, the layer's graph) is built once; everything
+constant per frame (encoder features, loss masks, edge weights) once a frame.
+
+Safety at batch 1 (guard.py, monitor.py): a frame with fewer than `min_sparse_points` sparse points is predicted
+with the current weights and not adapted on ("sparse-skip"); a divergence or collapse rolls back to the last good
+snapshot (weights, BN statistics and Adam state, taken while the loss is stable), or resets to the source when that
+fails too; on probe frames the accuracy monitor scores adapted against source on held-out sparse points, and resets
+and pauses adaptation when it is measurably worse.
+
+Full variant BatchNorm (methods.py): the decoder BNs normalise with (1−α_t)·running + α_t·frame statistics; the
+engine feeds the running statistics and α_t and, for methods that track them, carries the predict pass's mixture
+over to the next frame (DUA), exactly as export/reference.py does.
 
 Performance notes (measured with `proxytta bench`): the torch side runs its few small ops (a 3×3 conv and its
 weight gradient, ~1 ms) on one thread, because torch's OpenMP team on a busy small CPU stalls at every barrier
@@ -18,6 +29,7 @@ memory and most of its first-frame time.
 from __future__ import annotations
 
 import contextlib
+import copy
 import hashlib
 import json
 import time
@@ -27,15 +39,17 @@ from typing import Any, Iterator
 import numpy as np
 import torch
 
-from .bundle import FEATURES, LOSS_CONSTANTS, Bundle, rgb_to_input, sparse_to_input
+from .bundle import (BN_ALPHA, BN_BATCH_PREFIX, BN_PREFIX, BN_STAT_SUFFIXES, FEATURES, LOSS_CONSTANTS, Bundle,
+                     rgb_to_input, sparse_to_input)
 from .guard import DivergenceGuard, Event, GuardConfig
 from .layer import make_adaptation_layer
-from .methods import ADAPTER, ADAPTER_AND_BN, DECODER_BN, MethodSpec
+from .methods import MethodSpec
+from .monitor import AccuracyMonitor, MonitorConfig
 from .statefile import (StateError, check_identity, load_optimizer_tensors, load_state, optimizer_tensors,
                         save_state)
 
 MODES = ("adapt-then-predict", "low-latency")
-STAGES = ("encode", "proxy_target", "adapt_step", "backward_optimizer", "predict")
+STAGES = ("encode", "proxy_target", "adapt_step", "backward_optimizer", "predict", "monitor")
 
 
 @dataclass
@@ -45,6 +59,8 @@ class FrameResult:
     timings_ms: dict[str, float]  # per stage, and "total"
     steps: int  # inner steps actually applied
     events: list[Event] = field(default_factory=list)
+    # probe frames only: heldout_err_adapted_mm, heldout_err_source_mm, heldout_points (monitor.py)
+    monitor: dict[str, float] | None = None
 
 
 @dataclass
@@ -54,31 +70,40 @@ class EngineStats:
     nan_steps: int = 0
     budget_skipped: int = 0
     budget_shortened: int = 0
-    restores: int = 0
+    restores: int = 0  # rollbacks + resets to source, by the guard or the monitor
+    rollbacks: int = 0  # to the last good snapshot
+    sparse_skipped: int = 0
+    snapshots: int = 0
+    monitor_probes: int = 0
+    monitor_actions: int = 0
+    paused_frames: int = 0
     events: list[Event] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"frames": self.frames, "steps": self.steps, "nan_steps": self.nan_steps,
-                "budget_skipped": self.budget_skipped, "budget_shortened": self.budget_shortened,
-                "restores": self.restores, "events": [e.to_dict() for e in self.events]}
+        counters = ("frames", "steps", "nan_steps", "budget_skipped", "budget_shortened", "restores", "rollbacks",
+                    "sparse_skipped", "snapshots", "monitor_probes", "monitor_actions", "paused_frames")
+        return {**{k: getattr(self, k) for k in counters}, "events": [e.to_dict() for e in self.events]}
+
+
+def _kit_error(msg: str) -> Exception:
+    from adapters.errors import KitError
+
+    return KitError(msg)
 
 
 class Engine:
     def __init__(self, bundle: Bundle, method: MethodSpec, *, mode: str = "adapt-then-predict",
                  providers: list[str] | None = None, threads: int | None = None, budget_ms: float | None = None,
-                 guard: GuardConfig | None = None, predict_precision: str = "fp32", layer_threads: int | None = 1):
+                 guard: GuardConfig | None = None, predict_precision: str = "fp32", layer_threads: int | None = 1,
+                 monitor: MonitorConfig | None = None):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-        variant = method.variant or "fast"
-        if method.variant is None:
-            from adapters.errors import KitError
-
-            raise KitError(f"method '{method.name}' runs only on the torch backend (--backend torch)")
+        variant = method.variant
+        if variant is None:
+            raise _kit_error(f"method '{method.name}' runs only on the torch backend (--backend torch)")
         if variant not in bundle.variants:
-            from adapters.errors import KitError
-
-            raise KitError(f"method '{method.name}' needs the '{variant}' variant; {bundle.path} has "
-                           f"{', '.join(bundle.variants)} (export with --variant {variant} or both)")
+            raise _kit_error(f"method '{method.name}' needs the '{variant}' variant; {bundle.path} has "
+                             f"{', '.join(bundle.variants)} (export with --variant {variant} or both)")
         self.bundle, self.method, self.mode, self.budget_ms = bundle, method, mode, budget_ms
         self.layer_threads = layer_threads  # torch threads for the layer's ops (None: leave torch's setting)
         self.variant = variant
@@ -87,21 +112,20 @@ class Engine:
         self.encode = bundle.session(graphs["encode"], **opts)
         predict_key = "predict" if predict_precision == "fp32" else f"predict_{predict_precision}"
         if predict_key not in graphs:
-            from adapters.errors import KitError
-
-            raise KitError(f"{bundle.path}: no {predict_precision} predict graph (export with --{predict_precision})")
+            raise _kit_error(f"{bundle.path}: no {predict_precision} predict graph (export with --{predict_precision})")
         self.predict = bundle.session(graphs[predict_key], **opts)
-        self.adapt = bundle.session(graphs["adapt_step"], **opts) if method.adapts else None
+        self.adapt = bundle.session(graphs["adapt_step"], **opts) if method.inner_iter > 0 else None
         self._encode_outputs = [o.name for o in self.encode.get_outputs()]
         self._adapt_outputs = [o.name for o in self.adapt.get_outputs()] if self.adapt is not None else []
+        self._predict_outputs = [o.name for o in self.predict.get_outputs()]
         self._loss_terms = ("loss", "loss_z", "loss_sm") + (("loss_proxy",) if method.uses_proxy else ())
         if self.adapt is not None:
             shape = next(i.shape for i in self.adapt.get_inputs() if i.name == "p_t")
             self._no_proxy_target = np.zeros(shape, np.float32)
         self.proxy = bundle.session(graphs["proxy_target"], **opts) if method.uses_proxy else None
-        # the BN affine inputs each forward-only graph takes (full variant), looked up once, not per frame
-        self._bn_inputs = {name: {i.name for i in sess.get_inputs()} for name, sess in
-                           (("proxy", self.proxy), ("predict", self.predict)) if sess is not None}
+        # the BN inputs each graph takes (full variant), looked up once, not per frame
+        self._inputs = {name: {i.name for i in sess.get_inputs()} for name, sess in
+                        (("proxy", self.proxy), ("predict", self.predict), ("adapt", self.adapt)) if sess is not None}
         self.null_feature = torch.from_numpy(np.ascontiguousarray(bundle.null_feature))
         m = bundle.manifest
         self.profile = m["profile"]
@@ -112,11 +136,21 @@ class Engine:
         self.layer = make_adaptation_layer(m["adapter"]["kind"], m["adapter"]["channels"]).eval()
         self.layer.load_state_dict({k[len("adapter."):]: torch.from_numpy(v.copy()) for k, v in state.items()
                                     if k.startswith("adapter.")})
+        self.source_layer = copy.deepcopy(self.layer).requires_grad_(False)  # the monitor's source prediction
         self.bn_names: list[str] = list(m["variants"][variant].get("bn_params", []))
         self.bn = {n: torch.nn.Parameter(torch.from_numpy(state[n].copy())) for n in self.bn_names}
-        self.layer.requires_grad_(method.updates in (ADAPTER, ADAPTER_AND_BN))
+        self.layer.requires_grad_(method.updates_adapter)
         for p in self.bn.values():
-            p.requires_grad_(method.updates in (DECODER_BN, ADAPTER_AND_BN))
+            p.requires_grad_(method.updates_decoder_bn)
+        # stream BatchNorm (full variant of a bundle exported with it): running statistics fed to the graphs
+        self.stream_bn = variant == "full" and BN_ALPHA in self._inputs["predict"]
+        self.bn_stats = {n: v.copy() for n, v in state.items() if n.startswith(BN_PREFIX) and
+                         n.endswith(BN_STAT_SUFFIXES)} if self.stream_bn else {}
+        if variant == "full" and not self.stream_bn and (method.bn_alpha(0) != 1.0 or method.bn_track):
+            raise _kit_error(f"{bundle.path}: its full variant normalises with one frame's batch statistics only; "
+                             f"method '{method.name}' (bn {method.bn}, momentum {method.bn_momentum:g}) needs a bundle "
+                             "exported by this kit version (re-export it)")
+        self.frames_adapted = 0  # the BN momentum schedule's t
         self.params = [p for p in list(self.layer.parameters()) + list(self.bn.values()) if p.requires_grad]
         self.weights = {k: np.array(v, np.float32) for k, v in
                         (("w_z", method.w_z), ("w_sm", method.w_sm), ("w_proxy", method.w_proxy),
@@ -124,6 +158,7 @@ class Engine:
         self._source = self._snapshot()
         self.optimizer = self._make_optimizer()
         self.guard = DivergenceGuard(guard or GuardConfig())
+        self.monitor = AccuracyMonitor(monitor)
         self.stats = EngineStats()
         self._step_ms: float | None = None  # running estimate of one inner step, for the frame budget
         self._predict_ms: float | None = None
@@ -137,6 +172,7 @@ class Engine:
     def _snapshot(self) -> dict[str, torch.Tensor]:
         snap = {f"adapter.{k}": v.detach().clone() for k, v in self.layer.state_dict().items()}
         snap.update({n: p.detach().clone() for n, p in self.bn.items()})
+        snap.update({n: torch.from_numpy(v.copy()) for n, v in self.bn_stats.items()})
         return snap
 
     def weights_state(self) -> dict[str, torch.Tensor]:
@@ -147,14 +183,30 @@ class Engine:
             self.layer.load_state_dict({k[len("adapter."):]: v for k, v in tensors.items() if k.startswith("adapter.")})
             for n, p in self.bn.items():
                 p.copy_(tensors[n])
+        for n in self.bn_stats:
+            if n in tensors:  # a state file from before stream statistics keeps the current ones
+                self.bn_stats[n] = tensors[n].numpy().astype(np.float32).copy()
 
     def reset(self, frame: int | None = None, why: str = "episodic reset") -> None:
-        """Restore the source weights bit-exactly and start a fresh optimiser."""
+        """Restore the source weights and statistics bit-exactly and start a fresh optimiser."""
         self._load_weights(self._source)
         self.optimizer = self._make_optimizer()
+        self.frames_adapted = 0
         self.guard.reset()
+        self.monitor.reset()
         if frame is not None:
             self._event(frame, "reset", why)
+
+    def _full_snapshot(self) -> dict[str, Any]:
+        """Weights, statistics, Adam's state and the schedule position: what a rollback restores."""
+        opt = copy.deepcopy(self.optimizer.state) if self.optimizer is not None else None
+        return {"weights": self._snapshot(), "optimizer": opt, "frames_adapted": self.frames_adapted}
+
+    def _restore_snapshot(self, snap: dict[str, Any]) -> None:
+        self._load_weights(snap["weights"])
+        if self.optimizer is not None:
+            self.optimizer.state = copy.deepcopy(snap["optimizer"])
+        self.frames_adapted = snap["frames_adapted"]
 
     def _event(self, frame: int, kind: str, detail: str) -> Event:
         ev = Event(frame, kind, detail)
@@ -206,8 +258,17 @@ class Engine:
         return None
 
     # -- one frame ---------------------------------------------------------------------------------------
-    def _bn_feeds(self) -> dict[str, np.ndarray]:
-        return {n: p.detach().numpy() for n, p in self.bn.items()}
+    def _bn_feeds(self, graph: str, source: bool = False) -> dict[str, np.ndarray]:
+        """The BN inputs `graph` takes: affine, running statistics and α_t (source: the source values, α = 0)."""
+        names = self._inputs[graph]
+        if source:
+            feeds = {n: v.numpy() for n, v in self._source.items() if n in names}
+            return {**feeds, **({BN_ALPHA: np.float32(0.0)} if BN_ALPHA in names else {})}
+        feeds = {n: p.detach().numpy() for n, p in self.bn.items() if n in names}
+        feeds.update({n: v for n, v in self.bn_stats.items() if n in names})
+        if BN_ALPHA in names:
+            feeds[BN_ALPHA] = np.asarray(self.method.bn_alpha(self.frames_adapted), np.float32)
+        return feeds
 
     def process(self, rgb: np.ndarray, sparse: np.ndarray, index: int | None = None) -> FrameResult:
         """rgb uint8 H×W×3, sparse float32 H×W metres, at the bundle's input size."""
@@ -219,66 +280,137 @@ class Engine:
         index = self.stats.frames if index is None else index
         timings = dict.fromkeys(STAGES, 0.0)
         events: list[Event] = []
+        adapts = self.method.adapts
+        probe = adapts and self.monitor.is_probe(index)
+        held = None
+        if probe:  # the held-out points leave the input, so the loss constants never see them either
+            sparse_in, held = self.monitor.split(np.asarray(sparse, np.float32))
+        else:
+            sparse_in = sparse
 
         t = time.perf_counter()
         enc = dict(zip(self._encode_outputs, self.encode.run(None, {"rgb": rgb_to_input(rgb),
-                                                                     "sparse": sparse_to_input(sparse)})))
+                                                                     "sparse": sparse_to_input(sparse_in)})))
         feats = {k: enc[k] for k in FEATURES}
         image_feature = torch.from_numpy(enc["image_feature"])  # a view: ORT's output buffer, no copy
         timings["encode"] = _ms(t)
 
-        steps, losses, depth = 0, {}, None
-        n_steps = self._planned_steps(index, t_frame, events)
+        # frames not adapted on: too few sparse points, or the monitor paused adaptation
+        skip = None
+        if adapts and int(np.count_nonzero(sparse_in > 0)) < self.guard.config.min_sparse_points:
+            skip = "sparse-skip"
+            self.stats.sparse_skipped += 1
+            events.append(self._event(index, "sparse-skip", f"{int(np.count_nonzero(sparse_in > 0))} sparse points "
+                                      f"< {self.guard.config.min_sparse_points}: predicted, not adapted on"))
+        elif adapts and self.monitor.paused(index):
+            skip = "paused"
+            self.stats.paused_frames += 1
+
+        steps, losses, depth, last_out = 0, {}, None, None
+        n_steps = self._planned_steps(index, t_frame, events) if skip is None else 0
         if n_steps:
-            t = time.perf_counter()
-            p_t = self._no_proxy_target  # ignored by the graph when w_proxy = 0
-            if self.proxy is not None:
-                with torch.no_grad():
-                    a_null = self.layer(self.null_feature).numpy()
-                p_t = self.proxy.run(None, {"adapted_null_feature": a_null, "d4": feats["d4"], "d8": feats["d8"],
-                                            **self._bn_feeds_for("proxy")})[0]
-            timings["proxy_target"] = _ms(t)
-            constants = {**feats, **{k: enc[k] for k in LOSS_CONSTANTS}, "p_t": p_t, **self.weights}
-            for _ in range(n_steps):
+            constants = {**feats, **{k: enc[k] for k in LOSS_CONSTANTS}, **self.weights}
+            for k in range(n_steps):
+                t = time.perf_counter()
+                p_t = self._proxy_target(feats)  # every step: the layer (and BN affine) changed since the last one
+                timings["proxy_target"] += _ms(t)
                 t = time.perf_counter()
                 a = self.layer(image_feature)
-                out = self.adapt.run(None, {"adapted_feature": a.detach().numpy(), **constants, **self._bn_feeds()})
+                out = self.adapt.run(None, {"adapted_feature": a.detach().numpy(), **constants, "p_t": p_t,
+                                            **self._bn_feeds("adapt")})
                 out = dict(zip(self._adapt_outputs, out))
                 timings["adapt_step"] += _ms(t)
                 t = time.perf_counter()
                 ok = self._apply_gradients(a, out, index, events)
                 timings["backward_optimizer"] += _ms(t)
-                losses = {k: float(out[k]) for k in self._loss_terms}
+                losses = {name: float(out[name]) for name in self._loss_terms}
                 if ok:
                     steps += 1
-                    depth = out["depth"]
-                self._step_ms = _ema(self._step_ms, (timings["adapt_step"] + timings["backward_optimizer"]) / (_ + 1))
+                    depth, last_out = out["depth"], out
+                self._step_ms = _ema(self._step_ms, (timings["proxy_target"] + timings["adapt_step"] +
+                                                     timings["backward_optimizer"]) / (k + 1))
             why = self.guard.check_loss(losses.get("loss", float("nan")))
             if why:
-                events.append(self._restore(index, "divergence", why))
+                events.append(self._recover(index, "divergence", why))
                 depth = None
 
         if self.mode == "adapt-then-predict" or depth is None or steps == 0:
             t = time.perf_counter()
-            with torch.no_grad():
-                a = self.layer(image_feature).numpy()
-            depth = self.predict.run(None, {"adapted_feature": a, **feats, **self._bn_feeds_for("predict")})[0]
+            depth, last_out = self._predict(image_feature, feats)
             timings["predict"] = _ms(t)
             self._predict_ms = _ema(self._predict_ms, timings["predict"])
+        if adapts and skip is None:
+            self._carry_bn_statistics(last_out)
+            self.frames_adapted += 1
         depth = depth[0, 0]
-        if self.method.adapts:
+        if adapts and skip != "sparse-skip":  # a frame without points predicts the prior: not the weights' fault
             why = self.guard.check_prediction(depth, self.profile["min_depth"], self.profile["max_depth"])
             if why:
-                events.append(self._restore(index, "collapse", why))
+                events.append(self._recover(index, "collapse", why))
+                depth = self._predict(image_feature, feats)[0][0, 0]
+            elif skip is None and steps and self.guard.snapshot_due():
+                self.guard.keep(self._full_snapshot())
+                self.stats.snapshots += 1
+        monitor = None
+        if probe:
+            t = time.perf_counter()
+            monitor = self._probe(depth, image_feature, feats, sparse, held, index, skip, events)
+            timings["monitor"] = _ms(t)
         self.stats.frames += 1
         self.stats.steps += steps
         timings["total"] = _ms(t_frame)
-        return FrameResult(depth, losses, timings, steps, events)
+        return FrameResult(depth, losses, timings, steps, events, monitor)
 
     # -- helpers -----------------------------------------------------------------------------------------
-    def _bn_feeds_for(self, graph: str) -> dict[str, np.ndarray]:
-        names = self._bn_inputs[graph]
-        return {n: p.detach().numpy() for n, p in self.bn.items() if n in names}
+    def _proxy_target(self, feats: dict[str, np.ndarray]) -> np.ndarray:
+        if self.proxy is None:
+            return self._no_proxy_target  # ignored by the graph when w_proxy = 0
+        with torch.no_grad():
+            a_null = self.layer(self.null_feature).numpy()
+        return self.proxy.run(None, {"adapted_null_feature": a_null, "d4": feats["d4"], "d8": feats["d8"],
+                                     **self._bn_feeds("proxy")})[0]
+
+    def _predict(self, image_feature: torch.Tensor, feats: dict[str, np.ndarray], source: bool = False
+                 ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        layer = self.source_layer if source else self.layer
+        with torch.no_grad():
+            a = layer(image_feature).numpy()
+        out = self.predict.run(None, {"adapted_feature": a, **feats, **self._bn_feeds("predict", source)})
+        out = dict(zip(self._predict_outputs, out))
+        return out["depth"], out
+
+    def _carry_bn_statistics(self, out: dict[str, np.ndarray] | None) -> None:
+        """DUA: the running statistics become the mixture this frame's prediction normalised with."""
+        if not (self.stream_bn and self.method.bn_track and out is not None):
+            return
+        alpha = np.float32(self.method.bn_alpha(self.frames_adapted))
+        for n, v in self.bn_stats.items():
+            path, stat = n[len(BN_PREFIX):].rsplit(".", 1)
+            frame = out[f"{BN_BATCH_PREFIX}{path}.{'mean' if stat == 'running_mean' else 'var'}"]
+            self.bn_stats[n] = ((1 - alpha) * v + alpha * frame).astype(np.float32)
+
+    def _probe(self, depth: np.ndarray, image_feature: torch.Tensor, feats: dict[str, np.ndarray],
+               sparse: np.ndarray, held: np.ndarray, index: int, skip: str | None,
+               events: list[Event]) -> dict[str, float]:
+        """Score adapted and source predictions on the held-out points; reset and pause when adapted is worse."""
+        source_depth = self._predict(image_feature, feats, source=True)[0][0, 0]
+        h = held.reshape(depth.shape)
+        figures = {"heldout_err_adapted_mm": self.monitor.error_mm(depth, sparse, h),
+                   "heldout_err_source_mm": self.monitor.error_mm(source_depth, sparse, h),
+                   "heldout_points": float(h.sum())}
+        self.stats.monitor_probes += 1
+        if skip is None:  # while paused the weights are the source's: nothing to learn from the comparison
+            why = self.monitor.record(figures["heldout_err_adapted_mm"], figures["heldout_err_source_mm"],
+                                      int(h.sum()), index)
+            if why:
+                self.stats.monitor_actions += 1
+                self.stats.restores += 1
+                self._load_weights(self._source)
+                self.optimizer = self._make_optimizer()
+                self.frames_adapted = 0
+                self.guard.reset()
+                events.append(self._event(index, "monitor-reset", f"{why}; source weights restored"))
+        return figures
 
     def _planned_steps(self, index: int, t_frame: float, events: list[Event]) -> int:
         n = self.method.inner_iter if self.optimizer is not None else 0
@@ -312,9 +444,15 @@ class Engine:
         self.optimizer.step()
         return True
 
-    def _restore(self, index: int, kind: str, why: str) -> Event:
-        self.reset()
+    def _recover(self, index: int, kind: str, why: str) -> Event:
+        """Roll back to the last good snapshot; reset to source when there is none or it failed already."""
         self.stats.restores += 1
+        snap = self.guard.fallback()
+        if snap is not None:
+            self._restore_snapshot(snap)
+            self.stats.rollbacks += 1
+            return self._event(index, kind, f"{why}; rolled back to the last good snapshot")
+        self.reset()
         return self._event(index, kind, f"{why}; source weights restored")
 
 

@@ -1,9 +1,11 @@
-"""Keeping adaptation safe online: drop non-finite steps, and restore the source weights when the loss runs
-far above its recent level or the prediction collapses."""
+"""Keeping adaptation safe online: drop non-finite steps, skip frames with (almost) no sparse points, and when the
+loss runs far above its recent level or the prediction collapses, roll back to the last good snapshot (taken while
+the loss was stable), resetting to the source weights only when that fails too."""
 from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -16,12 +18,18 @@ class GuardConfig:
     collapse_std_m: float = 1e-3  # fire when the predicted depth is (almost) constant
     collapse_bound_frac: float = 0.95  # ... or when this share of pixels sits on the output bounds
     enabled: bool = True
+    # a frame with fewer sparse points is predicted, never adapted on (an unpaired lidar frame, a stereo dropout):
+    # ℓz on a handful of points pulls the whole map to them
+    min_sparse_points: int = 20
+    snapshot_every: int = 10  # consecutive stable frames between last-good snapshots
+    stable_factor: float = 1.5  # a frame's loss is stable at most this × the recent median
 
 
 @dataclass
 class Event:
     frame: int
-    kind: str  # "nan-step", "divergence", "collapse", "reset", "budget-skip", "budget-short", "state-load-failed"
+    kind: str  # "nan-step", "divergence", "collapse", "rollback", "reset", "sparse-skip", "budget-skip",
+    #            "budget-short", "monitor-rollback", "monitor-resume", "state-load-failed"
     detail: str
 
     def to_dict(self) -> dict:
@@ -34,9 +42,14 @@ class DivergenceGuard:
 
     def __post_init__(self) -> None:
         self.history: deque[float] = deque(maxlen=self.config.window)
+        self.stable_run = 0
+        self.last_good: Any = None  # an opaque snapshot the engine takes and restores
+        self.last_good_tried = False  # rolled back to it once already, and failed again before a newer one
 
     def reset(self) -> None:
         self.history.clear()
+        self.stable_run = 0
+        self.last_good, self.last_good_tried = None, False
 
     def check_loss(self, loss: float) -> str | None:
         """None when fine, else why it fired. A firing loss is not added to the history."""
@@ -46,9 +59,30 @@ class DivergenceGuard:
         if len(self.history) >= c.warmup:
             level = float(np.median(self.history))
             if level > 0 and loss > c.loss_factor * level:
+                self.stable_run = 0
                 return f"loss {loss:.4g} > {c.loss_factor:g} × recent median {level:.4g}"
+        stable = len(self.history) >= c.warmup and loss <= c.stable_factor * float(np.median(self.history))
+        self.stable_run = self.stable_run + 1 if stable else 0
         self.history.append(loss)
         return None
+
+    def snapshot_due(self) -> bool:
+        """True once every `snapshot_every` consecutive stable frames (the engine then takes a snapshot)."""
+        if self.config.enabled and self.stable_run >= self.config.snapshot_every:
+            self.stable_run = 0
+            return True
+        return False
+
+    def keep(self, snapshot: Any) -> None:
+        self.last_good, self.last_good_tried = snapshot, False
+
+    def fallback(self) -> Any:
+        """The snapshot to roll back to, or None: reset to source (none kept, or it failed once already)."""
+        if self.last_good is None or self.last_good_tried:
+            return None
+        self.last_good_tried = True
+        self.stable_run = 0
+        return self.last_good
 
     def check_prediction(self, depth: np.ndarray, min_depth: float, max_depth: float) -> str | None:
         c = self.config

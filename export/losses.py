@@ -7,6 +7,8 @@ Proxy loss: 2 − 2·cos (the code's form, mean over vectors), so the paper's w_
 it is switched off (gated to 0) once below `proxy_cutoff` (0.3 in the code)."""
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 import torch.nn.functional as F
 
@@ -58,3 +60,29 @@ def combine(lz: torch.Tensor, lsm: torch.Tensor, lproxy: torch.Tensor, w_z: torc
     """L = w_z·ℓz + w_sm·ℓsm + w_proxy·[ℓproxy ≥ cutoff]·ℓproxy."""
     gate = (lproxy.detach() >= proxy_cutoff).to(lproxy.dtype)
     return w_z * lz + w_sm * lsm + w_proxy * gate * lproxy
+
+
+class FrameConstants(NamedTuple):
+    """What the loss needs from a frame besides the prediction; constant over the inner steps (encode computes it
+    once a frame on the device)."""
+    z: torch.Tensor  # sparse depth clamped to the input range
+    z_valid: torch.Tensor  # sparse_validity(z)
+    edge_wx: torch.Tensor
+    edge_wy: torch.Tensor
+
+
+def frame_constants(rgb01: torch.Tensor, sparse: torch.Tensor, max_input_depth: float) -> FrameConstants:
+    """The one definition of the per-frame loss constants (the reference calls it, encode.onnx traces it)."""
+    z = sparse.clamp(0.0, max_input_depth)
+    return FrameConstants(z, sparse_validity(z), *edge_weights(rgb01))
+
+
+def objective(depth: torch.Tensor, c: FrameConstants, w_z: torch.Tensor | float, w_sm: torch.Tensor | float,
+              w_proxy: torch.Tensor | float, proxy_cutoff: torch.Tensor | float, p_t: torch.Tensor | None = None,
+              q: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The one definition of the test-time objective (the reference calls it, adapt_step.onnx traces it):
+    (L, ℓz, ℓsm, ℓproxy); ℓproxy = 0 when no proxy target/projection is given."""
+    lz = loss_z(depth, c.z, c.z_valid)
+    lsm = loss_smooth(depth, c.edge_wx, c.edge_wy)
+    lp = loss_proxy(p_t, q) if p_t is not None and q is not None else torch.zeros((), dtype=depth.dtype)
+    return combine(lz, lsm, lp, w_z, w_sm, w_proxy, proxy_cutoff), lz, lsm, lp

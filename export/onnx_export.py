@@ -12,9 +12,12 @@ and each conv's input gradient) becomes a Conv, over sub-pixel phases and a Dept
 gradient of which a Concat uses only some channels computes only those; ReLU's backward `Where` becomes a Mul.
 Measured on a width-32 bundle at 240×320 (2 cores): adapt_step about 1.5× faster, predict the same.
 
-Variants: "fast" keeps every BN in eval mode (running statistics); "full" switches the decoder BNs to batch
-statistics exactly like export/reference.use_batch_statistics (encode's BNs stay eval) and takes their affine
-parameters as inputs. The proxy heads are always frozen and in eval mode."""
+Variants: "fast" keeps every BN in eval mode (running statistics); "full" makes the decoder BNs
+export/stream_bn.StreamBatchNorm, exactly as the reference does (encode's BNs stay eval): their affine parameters,
+their running statistics (`bn.<path>.running_mean/var`) and the frame-statistics weight `bn.alpha` are inputs, and
+adapt_step and predict also output each BN's frame statistics (`bn_batch.<path>.mean/var`) so the device can carry
+them over the stream. The loss constants and the objective are export/losses.frame_constants / objective, the
+functions the reference calls. The proxy heads are always frozen and in eval mode."""
 from __future__ import annotations
 
 import contextlib
@@ -29,15 +32,16 @@ import torch
 import torch.nn as nn
 from torch.func import functional_call
 
-from edge_runtime.bundle import (ADAPT_INPUTS, ADAPT_OUTPUTS, BN_PREFIX, ENCODE_INPUTS, ENCODE_OUTPUTS,
-                                 GRAD_BN_PREFIX, PREDICT_INPUTS, PREDICT_OUTPUTS, PROXY_INPUTS, PROXY_OUTPUTS,
-                                 graph_file)
+from edge_runtime.bundle import (ADAPT_INPUTS, ADAPT_OUTPUTS, BN_ALPHA, BN_BATCH_PREFIX, BN_PREFIX, ENCODE_INPUTS,
+                                 ENCODE_OUTPUTS, GRAD_BN_PREFIX, PREDICT_INPUTS, PREDICT_OUTPUTS, PROXY_INPUTS,
+                                 PROXY_OUTPUTS, graph_file)
 
 from .gradient_graph import GraphModuleWrapper, requires_grad_copies, trace
-from .losses import combine, edge_weights, loss_proxy, loss_smooth, loss_z, sparse_validity
+from .losses import FrameConstants, frame_constants, objective
 from .model import EdgeDC, Encoded
 from .proxy import ProxyHeads
-from .reference import use_batch_statistics
+from .stream_bn import replace_batchnorms
+
 
 
 @dataclass
@@ -68,7 +72,7 @@ def variant_model(model: EdgeDC, variant: str) -> EdgeDC:
     """A frozen copy configured as the variant runs on the device."""
     m = copy.deepcopy(model).eval().requires_grad_(False)
     if variant == "full":
-        use_batch_statistics(list(m.decoder_batchnorms().values()))
+        replace_batchnorms(m, list(m.decoder_batchnorms()))
     elif variant != "fast":
         raise ValueError(f"unknown variant '{variant}' (fast or full)")
     return m
@@ -80,9 +84,33 @@ def bn_param_names(model: EdgeDC, only: set[str] | None = None) -> list[str]:
             for p in ("weight", "bias")]
 
 
+def bn_stat_names(model: EdgeDC, only: set[str] | None = None) -> list[str]:
+    """`<module path>.running_mean/.running_var` of the decoder BNs (optionally only those in `only`)."""
+    return [f"{path}.{s}" for path in model.decoder_batchnorms() if only is None or path in only
+            for s in ("running_mean", "running_var")]
+
+
 def bn_values(model: EdgeDC, names: list[str]) -> dict[str, torch.Tensor]:
     params = dict(model.named_parameters())
     return {BN_PREFIX + n: params[n].detach().clone() for n in names}
+
+
+def bn_stat_values(model: EdgeDC, alpha: float = 0.5) -> dict[str, torch.Tensor]:
+    """The source running statistics as full-variant inputs, and `bn.alpha` (parity checks run at 0.5, so both the
+    running and the frame statistics, and the gradient through the latter, are exercised)."""
+    buffers = dict(model.named_buffers())
+    out = {BN_PREFIX + n: buffers[n].detach().clone() for n in bn_stat_names(model)}
+    out[BN_ALPHA] = torch.tensor(float(alpha))
+    return out
+
+
+def _bn_batch_outputs(model: EdgeDC) -> list[str]:
+    return [f"{BN_BATCH_PREFIX}{path}.{s}" for path in model.decoder_batchnorms() for s in ("mean", "var")]
+
+
+def _batch_stats(model: EdgeDC) -> list[torch.Tensor]:
+    """The frame statistics each stream BN kept from the call just made (in _bn_batch_outputs' order)."""
+    return [t for bn in model.decoder_batchnorms().values() for t in bn.last_stats]
 
 
 def proxy_path_batchnorms(model: EdgeDC, a: torch.Tensor, feats: Encoded) -> set[str]:
@@ -103,9 +131,18 @@ def _feats(d2: torch.Tensor | None, d4: torch.Tensor, d8: torch.Tensor, z_in: to
     return Encoded(None, d2, d4, d8, z_in)  # the image feature is consumed by the adapter, never by decode
 
 
-def _with_params(call: _Call, names: list[str], values: tuple[torch.Tensor, ...]) -> Callable[..., object]:
+def _with_params(call: _Call, names: list[str], values: tuple[torch.Tensor, ...],
+                 alpha: torch.Tensor | None = None) -> Callable[..., object]:
+    """Run a model method with `names` (parameters or buffers) set to `values`, and every stream BN's alpha."""
     params = {"model." + n: v for n, v in zip(names, values)}
+    if alpha is not None:
+        params.update({f"model.{path}.alpha": alpha for path in call.model.decoder_batchnorms()})
     return lambda method, *args: functional_call(call, params, (method, *args))
+
+
+def _full_inputs(m: EdgeDC, only: set[str] | None = None) -> tuple[list[str], list[str]]:
+    """(affine names, statistics names) a full-variant graph takes, before `bn.alpha`."""
+    return bn_param_names(m, only), bn_stat_names(m, only)
 
 
 def _pick(pool: dict[str, torch.Tensor], names: tuple[str, ...] | list[str]) -> dict[str, torch.Tensor]:
@@ -118,10 +155,7 @@ def encode_spec(model: EdgeDC, pool: dict[str, torch.Tensor]) -> GraphSpec:
     max_in = m.profile.max_input_depth
 
     def encode(rgb: torch.Tensor, sparse: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        feats = m.encode(rgb, sparse)
-        z = sparse.clamp(0.0, max_in)  # the same constants export/reference.Adaptation.loss computes
-        wx, wy = edge_weights(rgb)
-        return (*feats, z, sparse_validity(z), wx, wy)
+        return (*m.encode(rgb, sparse), *frame_constants(rgb, sparse, max_in))
 
     return GraphSpec("encode", "fast", encode, _pick(pool, ENCODE_INPUTS), list(ENCODE_OUTPUTS))
 
@@ -130,17 +164,17 @@ def proxy_target_spec(model: EdgeDC, heads: ProxyHeads, variant: str, pool: dict
     """(a_null, d4, d8[, the BN affine the proxy path uses]) → p_t."""
     m = variant_model(model, variant)
     h = copy.deepcopy(heads).eval().requires_grad_(False)
-    names = []
+    names, alpha = [], []
     if variant == "full":
         used = proxy_path_batchnorms(m, pool["adapted_null_feature"], _feats(None, pool["d4"], pool["d8"], None))
-        names = bn_param_names(m, used)
+        names, alpha = sum(_full_inputs(m, used), []), [BN_ALPHA]
     call = _Call(m)
 
     def proxy_target(a_null: torch.Tensor, d4: torch.Tensor, d8: torch.Tensor, *bn: torch.Tensor):
-        net = _with_params(call, names, bn)
+        net = _with_params(call, names, bn[:len(names)], bn[len(names)] if alpha else None)
         return (h.online(net("proxy_feature", a_null, _feats(None, d4, d8, None))),)
 
-    inputs = _pick(pool, list(PROXY_INPUTS) + [BN_PREFIX + n for n in names])
+    inputs = _pick(pool, list(PROXY_INPUTS) + [BN_PREFIX + n for n in names] + alpha)
     return GraphSpec("proxy_target", variant, proxy_target, inputs, list(PROXY_OUTPUTS))
 
 
@@ -148,37 +182,41 @@ def adapt_step_spec(model: EdgeDC, heads: ProxyHeads, variant: str, pool: dict[s
     """(a, features, loss constants, p_t, loss weights[, BN affine]) → loss, terms, depth, dL/da[, dL/dBN]."""
     m = variant_model(model, variant)
     h = copy.deepcopy(heads).eval().requires_grad_(False)
-    names = bn_param_names(m) if variant == "full" else []
+    full = variant == "full"
+    names, stats = _full_inputs(m) if full else ([], [])
     call = _Call(m)
 
     def adapt_step(a, d2, d4, d8, z_in, z, z_valid, edge_wx, edge_wy, p_t, w_z, w_sm, w_proxy, proxy_cutoff, *bn):
         with torch.enable_grad():
-            a_leaf, *bn_leaves = requires_grad_copies(a, *bn)
-            net = _with_params(call, names, tuple(bn_leaves))
+            a_leaf, *bn_leaves = requires_grad_copies(a, *bn[:len(names)])
+            net = _with_params(call, names + stats, (*bn_leaves, *bn[len(names):len(names) + len(stats)]),
+                               bn[-1] if full else None)
             depth, proxy_feat = net("decode", a_leaf, _feats(d2, d4, d8, z_in))
-            lz = loss_z(depth, z, z_valid)
-            lsm = loss_smooth(depth, edge_wx, edge_wy)
-            lp = loss_proxy(p_t, h.target(proxy_feat))
-            total = combine(lz, lsm, lp, w_z, w_sm, w_proxy, proxy_cutoff)
+            batch = _batch_stats(m) if full else []
+            total, lz, lsm, lp = objective(depth, FrameConstants(z, z_valid, edge_wx, edge_wy), w_z, w_sm, w_proxy,
+                                           proxy_cutoff, p_t, h.target(proxy_feat))
             grads = torch.autograd.grad(total, [a_leaf, *bn_leaves])
-        return (total, lz, lsm, lp, depth, *grads)
+        return (total, lz, lsm, lp, depth, *grads, *[t.detach() for t in batch])
 
-    inputs = _pick(pool, list(ADAPT_INPUTS) + [BN_PREFIX + n for n in names])
-    outputs = list(ADAPT_OUTPUTS) + [GRAD_BN_PREFIX + n for n in names]
+    inputs = _pick(pool, list(ADAPT_INPUTS) + [BN_PREFIX + n for n in names + stats] + ([BN_ALPHA] if full else []))
+    outputs = list(ADAPT_OUTPUTS) + [GRAD_BN_PREFIX + n for n in names] + (_bn_batch_outputs(m) if full else [])
     return GraphSpec("adapt_step", variant, adapt_step, inputs, outputs)
 
 
 def predict_spec(model: EdgeDC, variant: str, pool: dict[str, torch.Tensor]) -> GraphSpec:
     """(a, features[, BN affine]) → depth."""
     m = variant_model(model, variant)
-    names = bn_param_names(m) if variant == "full" else []
+    full = variant == "full"
+    names = sum(_full_inputs(m), []) if full else []
     call = _Call(m)
 
     def predict(a, d2, d4, d8, z_in, *bn):
-        return (_with_params(call, names, bn)("decode", a, _feats(d2, d4, d8, z_in))[0],)
+        net = _with_params(call, names, bn[:len(names)], bn[-1] if full else None)
+        depth = net("decode", a, _feats(d2, d4, d8, z_in))[0]
+        return (depth, *(_batch_stats(m) if full else []))
 
-    inputs = _pick(pool, list(PREDICT_INPUTS) + [BN_PREFIX + n for n in names])
-    return GraphSpec("predict", variant, predict, inputs, list(PREDICT_OUTPUTS))
+    inputs = _pick(pool, list(PREDICT_INPUTS) + [BN_PREFIX + n for n in names] + ([BN_ALPHA] if full else []))
+    return GraphSpec("predict", variant, predict, inputs, list(PREDICT_OUTPUTS) + (_bn_batch_outputs(m) if full else []))
 
 
 def run_spec(spec: GraphSpec, pool: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

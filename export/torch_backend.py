@@ -4,9 +4,9 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import torch
 
-from edge_runtime.engine import FrameResult
+from edge_runtime.engine import EngineStats, FrameResult
+from edge_runtime.guard import Event, GuardConfig
 from edge_runtime.methods import MethodSpec
 
 from .model import EdgeDC, to_tensors
@@ -16,40 +16,32 @@ from .reference import make_adaptation
 
 class TorchBackend:
     """Runs the paper's protocol unchanged: per inner step a null-image and a real-image forward pass,
-    backward through the whole network, Adam; then one more forward to predict."""
+    backward through the whole network, Adam; then one more forward to predict. Frames with fewer sparse points
+    than the guard's `min_sparse_points` are predicted without adapting (as on the edge engine)."""
 
     def __init__(self, model: EdgeDC, heads: ProxyHeads | None, method: MethodSpec, seed: int = 0,
-                 mode: str = "adapt-then-predict"):
+                 mode: str = "adapt-then-predict", guard: GuardConfig | None = None):
         self.method = method
         self.mode = mode
+        self.min_sparse_points = (guard or GuardConfig()).min_sparse_points
         self.adaptation = make_adaptation(model, heads, method, seed)
+        self.stats = EngineStats()
 
     def reset(self) -> None:
         self.adaptation.reset()
 
     def process(self, rgb: np.ndarray, sparse: np.ndarray, index: int | None = None) -> FrameResult:
         t0 = time.perf_counter()
+        index = self.stats.frames if index is None else index
         x, z = to_tensors(rgb, sparse)
-        ad = self.adaptation
-        losses: dict[str, float] = {}
-        steps, depth = 0, None
-        t = time.perf_counter()
-        if ad.optimizer is not None:
-            for _ in range(self.method.inner_iter):
-                if self.mode == "low-latency":
-                    total, losses, d = ad.loss(x, z)
-                    ad.optimizer.zero_grad(set_to_none=True)
-                    total.backward()
-                    ad.optimizer.step()
-                    depth = d.detach()
-                else:
-                    losses = ad.adapt_step(x, z)
-                steps += 1
-        adapt_ms = (time.perf_counter() - t) * 1000
-        t = time.perf_counter()
-        if depth is None:
-            depth = ad.predict(x, z)
-        predict_ms = (time.perf_counter() - t) * 1000
+        events = []
+        adapt = self.method.adapts and int(np.count_nonzero(sparse > 0)) >= self.min_sparse_points
+        if self.method.adapts and not adapt:
+            self.stats.sparse_skipped += 1
+            events.append(Event(index, "sparse-skip", "too few sparse points to adapt on"))
+            self.stats.events.append(events[-1])
+        depth, log = self.adaptation.process(x, z, adapt=adapt, low_latency=self.mode == "low-latency")
         total_ms = (time.perf_counter() - t0) * 1000
-        return FrameResult(depth[0, 0].numpy(), losses, {"adapt": adapt_ms, "predict": predict_ms, "total": total_ms},
-                           steps)
+        self.stats.frames += 1
+        self.stats.steps += len(log)
+        return FrameResult(depth[0, 0].numpy(), log[-1] if log else {}, {"total": total_ms}, len(log), events)

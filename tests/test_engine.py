@@ -7,7 +7,8 @@ from adapters import open_source
 from edge_runtime.bundle import load_bundle
 from edge_runtime.engine import Engine
 from edge_runtime.guard import GuardConfig
-from edge_runtime.methods import methods_from_manifest
+from edge_runtime.methods import DUA, methods_from_manifest
+from edge_runtime.monitor import MonitorConfig
 from export.torch_backend import TorchBackend
 from tests.conftest import TINY_STREAM, tiny_model
 
@@ -41,24 +42,47 @@ class CountingSession:
         return getattr(self.session, name)
 
 
-@pytest.mark.parametrize("name", ["proxytta-fast", "proxytta", "lz-lsm", "bn-adapt-loss"])
-def test_one_engine_step_equals_the_torch_reference_step(bundle, frames, name):
+# every method the engine runs, and the stream BatchNorm schedules of the full variant
+ENGINE_METHODS = {
+    "lz": {}, "lz-lsm": {}, "proxytta-fast": {}, "proxytta": {}, "bn-adapt-loss": {},
+    "proxytta/dua": dict(bn="stream-decoder", **DUA),
+    "bn-adapt-loss/frame": dict(bn="stream-decoder", bn_momentum=1.0),
+    "proxytta/schneider": dict(bn="stream-decoder", bn_momentum=1 / 17),
+}
+
+
+def _ref_state(ref):
+    m = ref.adaptation.model
+    out = {f"adapter.{k}": v for k, v in m.adapter.state_dict().items()}
+    for path, bn in m.decoder_batchnorms().items():
+        for attr in ("weight", "bias", "running_mean", "running_var"):
+            out[f"bn.{path}.{attr}"] = getattr(bn, attr).detach()
+    return out
+
+
+@pytest.mark.parametrize("name", list(ENGINE_METHODS))
+def test_engine_equals_the_torch_reference_on_the_weights(bundle, frames, name):
+    """3 frames × 3 inner steps at lr 1e-2 (the shipped step count at a large lr): the loop is the same algorithm,
+    the proxy target recomputed at every step, BN statistics carried the same way."""
     model, heads = tiny_model()
-    s = spec(bundle, name, inner_iter=1, lr=1e-2)
-    eng, ref = Engine(bundle, s), TorchBackend(model, heads, s)
-    f = frames[0]
-    e, r = eng.process(f.rgb, f.sparse), ref.process(f.rgb, f.sparse)
+    s = spec(bundle, name.split("/")[0], inner_iter=3, lr=1e-2, **ENGINE_METHODS[name])
+    eng = Engine(bundle, s, monitor=MonitorConfig(every=0))
+    ref = TorchBackend(model, heads, s)
+    for f in frames[:3]:
+        e, r = eng.process(f.rgb, f.sparse), ref.process(f.rgb, f.sparse)
+        assert e.steps == r.steps == 3
     for k in r.losses:
-        assert e.losses[k] == pytest.approx(r.losses[k], rel=1e-4, abs=1e-6)
-    ref_adapter = ref.adaptation.model.adapter.state_dict()
-    for k, v in eng.layer.state_dict().items():
-        assert torch.allclose(v, ref_adapter[k], atol=1e-5, rtol=1e-4), k
-    bns = ref.adaptation.model.decoder_batchnorms()
-    for n, p in eng.bn.items():
-        mod, attr = n[len("bn."):].rsplit(".", 1)
-        assert torch.allclose(p, getattr(bns[mod], attr), atol=1e-5), n
-    if s.updates != "nothing":
-        assert not torch.equal(eng.layer.weight, eng._source["adapter.weight"]) or eng.bn
+        assert e.losses[k] == pytest.approx(r.losses[k], rel=1e-3, abs=1e-5)
+    theirs, ours = _ref_state(ref), eng.weights_state()
+    moved = 0
+    for k, v in ours.items():
+        src = eng._source[k]
+        scale = float((theirs[k] - src).abs().max()) + 1e-6  # how far adaptation moved the tensor
+        assert float((v - theirs[k]).abs().max()) <= 0.02 * scale + 1e-5, k
+        moved += not torch.equal(v, src)
+    assert moved >= (2 if s.updates_adapter else 0) + (2 if s.updates_decoder_bn else 0)
+    if s.bn_track:
+        assert any(not torch.equal(ours[k], eng._source[k]) for k in ours if k.endswith("running_mean"))
     assert np.abs(e.depth - r.depth).max() < 1e-3
 
 
@@ -71,7 +95,7 @@ def test_encode_runs_once_per_frame_whatever_the_inner_steps(bundle, frames):
         res = eng.process(f.rgb, f.sparse)
         assert res.steps == 3
     assert counters["encode"].calls == 2
-    assert counters["proxy"].calls == 2  # the proxy target once per frame, not per step
+    assert counters["proxy"].calls == 6  # the proxy target at every step: the layer changes between steps
     assert counters["adapt"].calls == 6
     assert counters["predict"].calls == 2
     low = Engine(bundle, spec(bundle, "proxytta-fast", inner_iter=2), mode="low-latency")
@@ -164,3 +188,57 @@ def test_torch_only_method_is_refused_on_the_engine(bundle):
 
     with pytest.raises(KitError, match="torch backend"):
         Engine(bundle, methods_from_manifest(bundle.presets)["cotta"])
+
+
+def _adam_state(eng):
+    return {i: {k: v.clone() for k, v in st.items()} for i, st in eng.optimizer.state.items()}
+
+
+def _same_adam(a, b):
+    return a.keys() == b.keys() and all(torch.equal(a[i][k], b[i][k]) for i in a for k in a[i])
+
+
+@pytest.mark.parametrize("points", [0, 5])
+def test_frames_without_enough_sparse_points_leave_weights_and_adam_untouched(bundle, frames, points):
+    eng = Engine(bundle, spec(bundle, "proxytta", lr=1e-2, inner_iter=3), guard=GuardConfig(min_sparse_points=20))
+    eng.process(frames[0].rgb, frames[0].sparse, 0)  # an adapted frame first: Adam has moments to lose
+    weights, adam = {k: v.clone() for k, v in eng.weights_state().items()}, _adam_state(eng)
+    sparse = frames[1].sparse.copy()
+    keep = np.flatnonzero(sparse)[:points]
+    thinned = np.zeros_like(sparse)
+    thinned.flat[keep] = sparse.flat[keep]
+    res = eng.process(frames[1].rgb, thinned, 1)
+    assert [e.kind for e in res.events] == ["sparse-skip"] and res.steps == 0
+    assert eng.stats.sparse_skipped == 1 and eng.stats.restores == 0  # no guard reset throws the learning away
+    assert all(torch.equal(weights[k], v) for k, v in eng.weights_state().items())
+    assert _same_adam(adam, _adam_state(eng))
+    assert np.isfinite(res.depth).all() and res.depth.shape == thinned.shape  # predicted with the current weights
+    assert eng.process(frames[2].rgb, frames[2].sparse, 2).steps == 3  # and adaptation goes on afterwards
+
+
+def test_guard_rolls_back_to_the_last_good_snapshot_then_to_source(bundle, frames):
+    eng = Engine(bundle, spec(bundle, "lz-lsm", lr=1e-3, inner_iter=3),
+                 guard=GuardConfig(warmup=2, snapshot_every=2), monitor=MonitorConfig(every=0))
+    f = frames[0]
+    for k in range(6):  # one frame repeated: the loss is stable, so snapshots are taken
+        assert not eng.process(f.rgb, f.sparse, k).events
+    assert eng.stats.snapshots >= 1
+    snap = eng.guard.last_good
+    assert any(not torch.equal(snap["weights"][k], eng._source[k]) for k in snap["weights"])  # not the source
+    with torch.no_grad():  # a runaway update: the layer's output blows up
+        eng.layer.weight.mul_(1e6)
+    res = eng.process(f.rgb, f.sparse, 6)
+    fired = [e for e in res.events if e.kind in ("divergence", "collapse")]
+    assert len(fired) == 1 and "last good" in fired[0].detail
+    assert eng.stats.rollbacks == 1 and eng.stats.restores == 1
+    assert all(torch.equal(snap["weights"][k], v) for k, v in eng.weights_state().items())
+    assert eng.optimizer.state.keys() == snap["optimizer"].keys()
+    assert all(torch.equal(eng.optimizer.state[i][k], snap["optimizer"][i][k]) for i in snap["optimizer"]
+               for k in snap["optimizer"][i])
+    assert np.isfinite(res.depth).all() and res.depth.std() > 1e-3  # re-predicted with the restored weights
+    with torch.no_grad():  # it fails again before a newer snapshot: back to source
+        eng.layer.weight.mul_(1e6)
+    res = eng.process(f.rgb, f.sparse, 7)
+    fired = [e for e in res.events if e.kind in ("divergence", "collapse")]
+    assert len(fired) == 1 and "source weights restored" in fired[0].detail and eng.stats.rollbacks == 1
+    assert all(torch.equal(eng._source[k], v) for k, v in eng.weights_state().items())

@@ -65,7 +65,11 @@ def test_graph_io_follows_the_contract(exported):
     step = names("adapt_step_full.onnx", "inputs")
     assert step[:14] == ["adapted_feature", "d2", "d4", "d8", "z_in", "z", "z_valid", "edge_wx", "edge_wy", "p_t",
                          "w_z", "w_sm", "w_proxy", "proxy_cutoff"]
-    assert step[14:] == m["variants"]["full"]["bn_params"]
+    n_bn = len(m["variants"]["full"]["bn_params"])
+    assert step[14:14 + n_bn] == m["variants"]["full"]["bn_params"]
+    # then the stream BN inputs: running statistics of every decoder BN and the frame-statistics weight
+    assert [e["role"] for e in g["adapt_step_full.onnx"]["inputs"][14 + n_bn:]] == ["bn_statistics"] * n_bn + ["bn_alpha"]
+    assert names("adapt_step_full.onnx", "outputs")[-n_bn:] == names("predict_full.onnx", "outputs")[1:]
     assert all(e["shape"] == [] for e in g["adapt_step.onnx"]["inputs"] if e["role"] == "loss_weight")
     assert names("adapt_step.onnx", "outputs") == ["loss", "loss_z", "loss_sm", "loss_proxy", "depth",
                                                    "grad_adapted_feature"]

@@ -47,20 +47,53 @@ def test_none_changes_nothing_and_matches_the_model(tiny):
 
 
 def test_bn_modes_per_method(tiny):
+    from export.stream_bn import StreamBatchNorm
+
     model, heads = tiny
     bn_all = lambda m: [b for b in m.modules() if isinstance(b, nn.BatchNorm2d)]  # noqa: E731
-    fast = make_adaptation(model, heads, METHODS["proxytta-fast"]).model
-    assert all(not b.training for b in bn_all(fast))  # running statistics
-    full = make_adaptation(model, heads, METHODS["proxytta"]).model
-    dec = set(map(id, full.decoder_batchnorms().values()))
-    for b in bn_all(full):
-        assert (b.training and b.running_mean is None) == (id(b) in dec)  # batch stats after the adaptation point only
-    bn = make_adaptation(model, heads, METHODS["bn-adapt"]).model
-    assert all(b.training and b.running_mean is None for b in bn_all(bn))
-    # bn-adapt changes the prediction (batch statistics) without any weight update
+    for name in ("proxytta-fast", "proxytta", "bn-adapt-loss"):  # source running statistics, plain eval BNs
+        m = make_adaptation(model, heads, METHODS[name]).model
+        assert all(not b.training and not isinstance(b, StreamBatchNorm) for b in bn_all(m)), name
+    stream = make_adaptation(model, heads, METHODS["proxytta"].with_overrides(bn="stream-decoder")).model
+    dec = set(map(id, stream.decoder_batchnorms().values()))
+    for b in bn_all(stream):
+        assert isinstance(b, StreamBatchNorm) == (id(b) in dec)  # stream statistics after the adaptation point only
+    bn = make_adaptation(model, heads, METHODS["bn-adapt"])
+    assert all(isinstance(b, StreamBatchNorm) for b in bn_all(bn.model))
+    # bn-adapt changes the prediction (stream statistics) without any weight update, and carries them over
     x, z = random_inputs()
+    before = {k: v.clone() for k, v in bn.model.state_dict().items()}
+    depth, _ = bn(x, z)
     with torch.no_grad():
-        assert not torch.allclose(bn(x, z), model(x, z))
+        assert not torch.allclose(depth, model(x, z))
+    changed = _changed(before, bn.model.state_dict())
+    assert changed and all(k.endswith(("running_mean", "running_var", "alpha")) for k in changed)
+
+
+def test_registry_dispatches_on_the_algorithm_not_the_name(tiny):
+    from adapters.errors import KitError
+    from export.reference import CoTTA
+
+    model, heads = tiny
+    renamed = METHODS["cotta"].with_overrides(name="my-teacher")
+    assert type(make_adaptation(model, heads, renamed)) is CoTTA
+    assert type(make_adaptation(model, heads, METHODS["lz"].with_overrides(name="cotta"))) is not CoTTA
+    with pytest.raises(KitError, match="unknown algorithm 'tent'"):
+        make_adaptation(model, heads, METHODS["lz"].with_overrides(algorithm="tent"))
+
+
+def test_cotta_reset_restores_student_and_teacher(tiny):
+    model, heads = tiny
+    ad = make_adaptation(model, heads, METHODS["cotta"].with_overrides(lr=1e-2, inner_iter=1))
+    ad.n_aug = 1
+    source = {k: v.clone() for k, v in ad.state_dict().items()}
+    assert any(k.startswith("teacher.") for k in source)  # the snapshot covers the teacher built in setup
+    x, z = random_inputs()
+    for _ in range(2):
+        ad(x, z)
+    assert any(k.startswith("teacher.") for k in _changed(source, ad.state_dict()))
+    ad.reset()
+    assert not _changed(source, ad.state_dict())
 
 
 def test_reset_restores_source_weights_exactly(tiny):
