@@ -32,7 +32,8 @@ from .model import EdgeDC, count_parameters, to_tensors
 from .onnx_export import (GraphSpec, adapt_step_spec, bn_param_names, bn_stat_values, bn_values, encode_spec,
                           export_graph, null_feature, predict_spec, proxy_target_spec, run_spec, variant_model)
 from .proxy import ProxyHeads
-from .reduced_precision import adapter_outputs, fold_batchnorms, predict_mae_mm, to_fp16, to_int8
+from .reduced_precision import (DEFAULT_MAX_REL_CHANGE, adapter_outputs, fold_batchnorms, predict_mae_mm, refusal,
+                                to_fp16, to_int8)
 
 PARITY_FORMAT = "proxytta-parity/1"
 PARITY_FRAMES_STORED = 2  # frames kept in parity.safetensors (all parity frames count for reduced precision)
@@ -227,8 +228,10 @@ def _model_section(model: EdgeDC, heads: ProxyHeads) -> dict[str, Any]:
 
 def _reduced_precision(staging: Path, ref: _Reference, model: EdgeDC, frames: list, calib: list | None,
                        opset: int | None, fp16: bool, int8: bool, data: dict[str, str],
-                       stamp_props: dict[str, str]) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Writes predict_fp16/int8.onnx; returns ({file: proto}, manifest 'reduced_precision')."""
+                       stamp_props: dict[str, str], max_rel_change: float = DEFAULT_MAX_REL_CHANGE
+                       ) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Writes predict_fp16/int8.onnx when its MAE change is within `max_rel_change` (reduced_precision.refusal);
+    returns ({file: proto}, manifest 'reduced_precision', which records a refused graph's figures too)."""
     import onnxruntime as ort
 
     enc = ort.InferenceSession(str(staging / graph_file("encode", "fast")), providers=["CPUExecutionProvider"])
@@ -256,9 +259,15 @@ def _reduced_precision(staging: Path, ref: _Reference, model: EdgeDC, frames: li
         sess = ort.InferenceSession(str(staging / name), providers=["CPUExecutionProvider"])
         mae = predict_mae_mm(sess, eval_feeds, gts, profile)
         rel = None if mae is None or not mae32 else (mae - mae32) / mae32
+        why = refusal(kind, rel, max_rel_change)
         figures[kind] = {"mae_mm_fp32": mae32, "mae_mm": mae, "rel_change": rel, "frames": len(frames),
-                         "data": data["eval"], **({"calib": data["calib"], "calib_frames": len(calib)}
-                                                  if kind == "int8" else {})}
+                         "data": data["eval"], "threshold": max_rel_change, "written": why is None,
+                         **({"refused": why} if why else {}),
+                         **({"calib": data["calib"], "calib_frames": len(calib)} if kind == "int8" else {})}
+        if why:
+            del sess
+            (staging / name).unlink()
+            continue
         protos[name] = proto
     return protos, figures
 
@@ -285,7 +294,7 @@ def _swap_in(staging: Path, out: Path) -> None:
 def export_bundle(model: EdgeDC, heads: ProxyHeads | None, height: int, width: int, out: str | Path,
                   variants: Iterable[str] = VARIANTS, fp16: bool = False, int8_calib: str | None = None,
                   opset: int | None = None, parity_uri: str | None = None, parity_frames: int = PARITY_FRAMES_STORED,
-                  progress: bool = True) -> "ExportResult":
+                  progress: bool = True, max_rel_change: float = DEFAULT_MAX_REL_CHANGE) -> "ExportResult":
     """Export a bundle folder; returns its path, manifest and the verify checks run on it."""
     from tqdm import tqdm
 
@@ -343,7 +352,8 @@ def export_bundle(model: EdgeDC, heads: ProxyHeads | None, height: int, width: i
         if fp16 or int8_calib:
             step("reduced precision")
             extra, reduced = _reduced_precision(staging, ref, model, frames, calib, opset, fp16, bool(int8_calib),
-                                                {"eval": parity_uri, "calib": int8_calib or ""}, props)
+                                                {"eval": parity_uri, "calib": int8_calib or ""}, props,
+                                                max_rel_change)
             protos.update(extra)
             bar.update(len(extra))
         step("manifest")
@@ -375,7 +385,8 @@ def _manifest(model: EdgeDC, heads: ProxyHeads, height: int, width: int, variant
         graphs = {"encode": graph_file("encode", v)}
         graphs.update({s.role: s.file for s in ref.specs[v]})
         if v == "fast":
-            graphs.update({f"predict_{k}": graph_file(f"predict_{k}", "fast") for k in reduced})
+            graphs.update({f"predict_{k}": graph_file(f"predict_{k}", "fast") for k, f in reduced.items()
+                           if f.get("written", True)})
         var_section[v] = {"graphs": graphs, "bn_params": [BN_PREFIX + n for n in bn_param_names(ref.model)]
                           if v == "full" else []}
     files = sorted(p.name for p in staging.iterdir() if p.is_file() and p.name != MANIFEST)
