@@ -91,6 +91,7 @@ def _ort_parameter_gradients(bundle, model, variant: str, spec, frame_rgb: np.nd
     pool["adapted_feature"] = a.detach().numpy()
     pool.update({n: np.asarray(getattr(spec, n), np.float32) for n in ("w_z", "w_sm", "w_proxy", "proxy_cutoff")})
     pool.update({k: v for k, v in bundle.adapter_state().items() if k.startswith("bn.")})
+    pool["bn.alpha"] = np.asarray(spec.bn_alpha(0), np.float32)  # the method's frame-statistics weight
     pt = bundle.session(bundle.graph("proxy_target", variant))
     pool["p_t"] = pt.run(None, {i.name: pool[i.name] for i in pt.get_inputs()})[0]
     step = bundle.session(bundle.graph("adapt_step", variant))
