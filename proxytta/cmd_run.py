@@ -3,6 +3,8 @@ service (edge_runtime.service), which owns the loop, the state, the stop and the
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 
 from .defaults import DEFAULT_BUNDLE
 
@@ -24,4 +26,16 @@ def run(args: argparse.Namespace) -> int:
     opts = merge(args, load_config(args.config) if args.config else None)
     service = Service(opts, default_bundle=DEFAULT_BUNDLE)
     with service.handle_signals():  # restored however run ends, a source that fails to open included
-        return service.run()
+        code = service.run()
+    if _started_as_run():
+        # The state is saved, outputs closed, source released: skip the interpreter's teardown of torch,
+        # onnxruntime and OpenCV thread pools, which on a loaded device takes seconds a stop cannot spare.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
+
+
+def _started_as_run() -> bool:
+    """Whether this process is `proxytta run` itself (not a host that called the CLI in-process, e.g. a test)."""
+    return sys.argv[1:2] == ["run"] and os.path.basename(sys.argv[0]) in ("proxytta", "cli.py")

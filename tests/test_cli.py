@@ -55,6 +55,9 @@ print(json.dumps([rc, sorted(sys.modules)]))
     assert rc == 0
     top = {m.split(".")[0] for m in modules}
     assert {"onnxruntime", "torch", "cv2", "safetensors", "edge_runtime"} <= top  # it did run the engine
-    extras = {"onnx", "onnxscript", "onnxconverter_common", "export", "matplotlib", "ray", "depthai", "serial",
-              "sklearn", "scipy", "sweeps"}
+    extras = {"onnx", "onnxscript", "onnxconverter_common", "matplotlib", "ray", "depthai", "serial", "sklearn",
+              "scipy", "sweeps"}
     assert top & extras == set()
+    # of the kit's torch side, only the modules that declare the subcommands' flags (no model, no exporter)
+    cli_modules = {"export"} | {module for _, module, _ in COMMANDS}
+    assert [m for m in modules if m.split(".")[0] == "export" and m not in cli_modules] == []
