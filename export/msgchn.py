@@ -29,6 +29,12 @@ def keep_nearest_pool(z: torch.Tensor, k: int) -> torch.Tensor:
     return torch.where(m > 0, 1.0 / m.clamp_min(1e-6), torch.zeros_like(m))
 
 
+def upsample2(x: torch.Tensor) -> torch.Tensor:
+    """Nearest ×2 upsampling of a 1-channel map as a transposed convolution with a fixed 2×2 kernel of ones: the
+    gradient export handles its backward (a convolution), while upsample_nearest2d's backward has no ONNX form."""
+    return F.conv_transpose2d(x, torch.ones(1, 1, 2, 2, dtype=x.dtype, device=x.device), stride=2)
+
+
 class Hourglass(nn.Module):
     """One cascade unit: two stride-2 encoder levels (guidance added at each), two upsampling levels with a skip,
     a depth head. The guidance tensors must have the encoder levels' channels and sizes."""
@@ -115,10 +121,10 @@ class MSGCHN(ContractNet):
         prior = feats.z_in[:, 2:3] * p.max_depth
         r4, bottleneck = self._stage4(a, feats, g)
         d4 = self._depth(r4, F.avg_pool2d(prior, 4))
-        up4 = F.interpolate(d4, scale_factor=2.0, mode="nearest") / p.max_depth
-        r2, _ = self.hg2(torch.cat([feats.d2, up4], 1), self.p["4a"](g["h4"]), self.p["8b"](g["h8"]))
-        d2 = self._depth(r2, F.interpolate(d4, scale_factor=2.0, mode="nearest"))
-        up2 = F.interpolate(d2, scale_factor=2.0, mode="nearest")
+        up4 = upsample2(d4)
+        r2, _ = self.hg2(torch.cat([feats.d2, up4 / p.max_depth], 1), self.p["4a"](g["h4"]), self.p["8b"](g["h8"]))
+        d2 = self._depth(r2, up4)
+        up2 = upsample2(d2)
         r1, _ = self.hg1(torch.cat([feats.z_in, up2 / p.max_depth], 1), self.p["2"](g["h2"]), self.p["4b"](g["h4"]))
         return self._depth(r1, up2), bottleneck
 

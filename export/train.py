@@ -63,10 +63,19 @@ SOURCE_VAL = ["synthetic:indoor?frames=24&seed=99&size=240x320&sparse=harris",
 GUIDED = {"propagation": 6}
 
 PRESETS: dict[str, TrainPreset] = {
-    # EdgeDC with image-guided propagation, photometric and sparse-pattern augmentation (the shipped default)
-    "default": TrainPreset("default", train=SOURCE_TRAIN, val=SOURCE_VAL, batch=8,
-                           stage0=StageConfig(8, 230, 2e-3), stage_a=StageConfig(1, 100, 1e-3),
-                           stage_b=StageConfig(2, 100, 1e-3), model=GUIDED, augment=True),
+    # the recipe of the shipped models/default: plain EdgeDC, harris 0.5 % with density dropout, no photometric
+    # augmentation (its stage b ran before the target projector kept its own BN statistics and the EMA schedule)
+    "default": TrainPreset(
+        "default",
+        train=["synthetic:indoor?frames=1600&seed=1&size=240x320&sparse=harris",
+               "7scenes:{real}/sevenscenes_redkitchen?frames=0:450:2&size=240x320&sparse=harris"],
+        val=["synthetic:indoor?frames=48&seed=99&size=240x320&sparse=harris",
+             "7scenes:{real}/sevenscenes_redkitchen?frames=460:500:4&size=240x320&sparse=harris"]),
+    # EdgeDC with image-guided propagation, photometric and sparse-pattern augmentation (models/guided: measured
+    # worse than the default on the real targets after this many steps, see its card; not shipped as the default)
+    "guided": TrainPreset("guided", train=SOURCE_TRAIN, val=SOURCE_VAL, batch=8,
+                          stage0=StageConfig(8, 230, 2e-3), stage_a=StageConfig(1, 100, 1e-3),
+                          stage_b=StageConfig(2, 100, 1e-3), model=GUIDED, augment=True),
     # the same recipe in a few minutes: checks that the image matters before a long run
     "smoke": TrainPreset("smoke", train=[f"synthetic:indoor?frames=300&seed=1&size=240x320&{_H1}",
                                          f"7scenes:{{real}}/sevenscenes_redkitchen?frames=0:450:3&size=240x320&{_H1}"],
@@ -78,16 +87,10 @@ PRESETS: dict[str, TrainPreset] = {
     "msgchn": TrainPreset("msgchn", train=SOURCE_TRAIN, val=SOURCE_VAL, batch=8,
                           stage0=StageConfig(3, 150, 2e-3), stage_a=StageConfig(1, 50, 1e-3),
                           stage_b=StageConfig(1, 100, 1e-3), model={"arch": "msgchn", "width": 32}, augment=True),
-    # train in simulation, adapt on the robot: the default's recipe on the synthetic domain alone
+    # train in simulation, adapt on the robot: the guided recipe on the synthetic domain alone (not run yet)
     "sim2real": TrainPreset("sim2real", train=SOURCE_TRAIN[:1], val=SOURCE_VAL[:1], batch=8,
                             stage0=StageConfig(4, 200, 2e-3), stage_a=StageConfig(1, 100, 1e-3),
                             stage_b=StageConfig(1, 100, 1e-3), model=GUIDED, augment=True),
-    # the previous default (EdgeDC without propagation, harris 0.5 % only, density dropout), for comparison
-    "edgedc-plain": TrainPreset(
-        "edgedc-plain",
-        train=["synthetic:indoor?frames=1600&seed=1&size=240x320&sparse=harris",
-               "7scenes:{real}/sevenscenes_redkitchen?frames=0:450:2&size=240x320&sparse=harris"],
-        val=SOURCE_VAL),
     # for tests and smoke runs: seconds, not minutes
     "tiny": TrainPreset(
         "tiny", size=(48, 64), crop=None, batch=4,
