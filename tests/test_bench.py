@@ -7,6 +7,7 @@ import pytest
 from onnx import TensorProto, helper, numpy_helper
 
 from edge_runtime.bench import graph_macs
+from edge_runtime.engine import STAGES
 from export.model import save_model
 from proxytta.cli import main
 from tests.conftest import TINY_STREAM, tiny_model
@@ -84,14 +85,19 @@ def tiny_model_dir(tmp_path_factory):
 
 def test_bench_command_smoke(tiny_bundle, tiny_model_dir, capsys):
     assert main(["bench", "--bundle", str(tiny_bundle), "--model", str(tiny_model_dir), "--data", TINY_STREAM,
-                 "--frames", "2", "--warmup", "1", "--threads", "1", "--worker-frames", "2", "--json"]) == 0
+                 "--frames", "2", "--warmup", "1", "--threads", "1", "--worker-frames", "2", "--compile-backend",
+                 "eager", "--json"]) == 0
     out = capsys.readouterr().out.strip().splitlines()
     result = json.loads(out[-1])
     text = "\n".join(out[:-1])
     assert "speed-up" in text and "peak RSS" in text and "% of peak" in text
     for key in ("reference_ms", "runtime_ms", "speedup", "peak_rss_mb", "startup_ms", "peak_gflops",
-                "adapt_step_share_of_peak", "mae_rel_diff", "methods", "runtime_only"):
+                "adapt_step_share_of_peak", "mae_rel_diff", "methods", "runtime_only", "compiled_reference_ms",
+                "speedup_compiled", "frame_share_of_peak", "compile_s", "proxy_target_ms"):
         assert key in result, key
+    assert "compiled ms" in text and "compilation" in text and "proxy target" in text
+    assert result["speedup_compiled"] == pytest.approx(result["compiled_reference_ms"] / result["runtime_ms"])
+    assert 0 < result["frame_share_of_peak"] < 1 and result["compile_s"] > 0 and result["proxy_target_ms"] > 0
     assert set(result["methods"]) == {"none/adapt-then-predict", "proxytta-fast/adapt-then-predict",
                                       "proxytta-fast/low-latency", "proxytta/adapt-then-predict",
                                       "proxytta/low-latency"}
@@ -99,11 +105,12 @@ def test_bench_command_smoke(tiny_bundle, tiny_model_dir, capsys):
     assert result["reference_ms"] > 0 and result["runtime_ms"] > 0
     assert 20 < result["peak_rss_mb"] < 2000 and result["startup_ms"] > 0 and result["peak_gflops"] > 0.1
     fast = result["methods"]["proxytta-fast/adapt-then-predict"]
-    assert set(fast["runtime"]["stages_ms"]) == {"encode", "proxy_target", "adapt_step", "backward_optimizer",
-                                                 "predict"}
+    assert set(fast["runtime"]["stages_ms"]) == set(STAGES)  # every stage of the engine, proxy target included
     assert fast["runtime"]["stages_ms"]["adapt_step"] > 0 and fast["gflop_per_frame"] > 0
-    # the same frames give the same accuracy on both sides
+    # the same frames give the same accuracy on every side (the compiled reference runs the same loop: its
+    # warm-up frame is undone, so it adapts on exactly the frames the others see)
     assert all(e["mae_rel_diff"] is not None and e["mae_rel_diff"] < 0.01 for e in result["methods"].values())
+    assert all(e["compiled_mae_rel_diff"] < 1e-4 for e in result["methods"].values())
     # the runtime-only worker never loaded the exporter, torch.onnx or sympy (what torch.optim / autograd pull in)
     for w in result["runtime_only"].values():
         assert not w["export_imported"] and not w["torch_onnx_imported"] and not w["sympy_imported"]
