@@ -44,9 +44,11 @@ MONITOR_KEYS = ("heldout_err_adapted_mm", "heldout_err_source_mm", "heldout_poin
 
 def replay(uri: str, methods: list[MethodSpec], factory: BackendFactory, *, trials: int, height: int, width: int,
            profile: dict[str, Any], progress: bool = True, max_frames: int | None = None,
-           trial_ids: list[int] | None = None, corruption: str | None = None) -> ReplayResult:
+           trial_ids: list[int] | None = None, corruption: str | None = None,
+           corrupt_sparse: bool = False) -> ReplayResult:
     """`trial_ids` runs only those trials of range(trials) (a sweep cell is one trial); None runs them all.
-    `corruption` (`NAME:SEVERITY`, adapters/corruptions.py) shifts every frame's image; None: the clean stream."""
+    `corruption` (`NAME:SEVERITY`, adapters/corruptions.py) shifts every frame's image; None: the clean stream.
+    `corrupt_sparse` re-samples the sparse input on the corrupted image (else it stays the clean frame's)."""
     from tqdm import tqdm
 
     from adapters import open_source
@@ -58,7 +60,8 @@ def replay(uri: str, methods: list[MethodSpec], factory: BackendFactory, *, tria
     n_frames = 0
     stats: dict[str, list[dict]] = {m.name: [] for m in methods}
     for trial in (range(trials) if trial_ids is None else trial_ids):
-        source = open_source(uri, size=f"{height}x{width}", trial=trial, **({"corrupt": corruption} if corruption else {}))
+        shift = {"corrupt": corruption, "corrupt_sparse": int(corrupt_sparse)} if corruption else {}
+        source = open_source(uri, size=f"{height}x{width}", trial=trial, **shift)
         backends = {m.name: factory(m, trial) for m in methods}
         total = len(source) if max_frames is None else min(len(source), max_frames)
         n_frames = total
@@ -180,7 +183,8 @@ def format_robustness(rob: dict[str, Any]) -> str:
     width = max(9, *(len(c) for c in conds))
     head = f"{'method':<15} {'clean':>{width}} " + " ".join(f"{c:>{width}}" for c in conds) + \
         f" {'mean corr.':>{width + 1}} {'mCE %':>7} {'mRR %':>7}"
-    lines = [f"robustness ({rob['metric']}; mCE normalised by '{rob['reference']}' under each corruption)", head,
+    sparse = f"; sparse input {rob['sparse']}" if "sparse" in rob else ""
+    lines = [f"robustness ({rob['metric']}; mCE normalised by '{rob['reference']}' under each corruption{sparse})", head,
              "-" * len(head)]
     for name, e in rob["methods"].items():
         lines.append(f"{name:<15} {e['clean']:>{width}.1f} " + " ".join(f"{e['corrupted'][c]:>{width}.1f}" for c in conds)

@@ -31,6 +31,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="also run the stream under these image corruptions (e.g. dark:3,fog:3,motion_blur:3,"
                         "gaussian_noise:3,jpeg:3; families in adapters/corruptions.py) and report each method's mCE "
                         "and mRR (RoboDepth-style, normalised by 'none', which must be among --methods)")
+    p.add_argument("--corrupt-sparse", action="store_true", help="with --corruptions: re-sample the sparse input on "
+                   "the corrupted image (a VIO-corner sensor in the same light) instead of keeping the clean frame's")
     p.add_argument("--report", default=None, help="write report.md, results.json, frames.csv and plots here")
     p.add_argument("--json", action="store_true", help="print the results as one JSON object on the last line")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -57,6 +59,8 @@ def run(args: argparse.Namespace) -> int:
         raise KitError(f"--frames must be at least 1, got {args.frames}")
     names = [n.strip() for n in args.methods.split(",") if n.strip()]
     corruptions = []
+    if args.corrupt_sparse and not args.corruptions:
+        raise KitError("--corrupt-sparse re-samples the sparse input of the --corruptions runs; give --corruptions")
     if args.corruptions:
         try:
             corruptions = [str(c) for c in parse_list(args.corruptions)]
@@ -64,8 +68,9 @@ def run(args: argparse.Namespace) -> int:
             raise KitError(f"--corruptions {args.corruptions}: {exc}") from None
         if "none" not in names:
             raise KitError("--corruptions: mCE is normalised by the un-adapted network, so --methods must include 'none'")
-        if "corrupt=" in args.data:
-            raise KitError(f"--corruptions with a --data URI that already has corrupt=: {args.data}")
+        if "corrupt=" in args.data or "corrupt_sparse=" in args.data:
+            raise KitError(f"--corruptions with a --data URI that already has corrupt= (use --corrupt-sparse for "
+                           f"corrupt_sparse): {args.data}")
     set_threads(args.threads)
     bundle = load_bundle(args.bundle)
     networks = ",".join(n for n in names if n not in BASELINE_METHODS)
@@ -82,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
     def run_one(corruption: str | None):
         return replay(args.data, methods, factory, trials=args.trials, height=m["input"]["height"],
                       width=m["input"]["width"], profile=m["profile"], progress=not args.quiet,
-                      max_frames=args.frames, corruption=corruption)
+                      max_frames=args.frames, corruption=corruption, corrupt_sparse=args.corrupt_sparse)
 
     result = run_one(None)
     print(format_table(result))
@@ -91,6 +96,8 @@ def run(args: argparse.Namespace) -> int:
         shifted[c] = run_one(c)
         print(format_table(shifted[c]))
     rob = robustness(result.methods, {c: r.methods for c, r in shifted.items()}) if shifted else None
+    if rob:
+        rob["sparse"] = "re-sampled on the corrupted image" if args.corrupt_sparse else "the clean frame's"
     if rob:
         print(format_robustness(rob))
     if args.report:

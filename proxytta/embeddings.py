@@ -47,7 +47,7 @@ def panel_embeddings(panel: dict[str, Any], bundle: Any, model_dir: str | Path,
         return {"skipped": f"model folder {model_dir} could not be loaded ({type(exc).__name__}: {exc})"}
     mine = {f"adapter.{k}": v.detach().numpy() for k, v in model.adapter.state_dict().items()}
     if heads is None or mine.keys() != source.keys() or \
-            any(not np.allclose(mine[k], source[k], atol=1e-6) for k in source):
+            any(mine[k].shape != source[k].shape or not np.allclose(mine[k], source[k], atol=1e-6) for k in source):
         return {"skipped": f"{model_dir} is not the source model of {bundle.path} (its adaptation layer differs)"}
     model.eval()
     heads.eval()

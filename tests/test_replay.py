@@ -135,6 +135,7 @@ def test_replay_corruptions_report_mce_mrr_beside_the_fill_baselines(tiny_bundle
     (["--methods", "lz-lsm", "--corruptions", "fog:3"], "must include 'none'"),
     (["--methods", "none", "--corruptions", "fog:9"], "severity 1-5"),
     (["--methods", "none", "--corruptions", "smog:2"], "unknown corruption 'smog'"),
+    (["--methods", "none", "--corrupt-sparse"], "give --corruptions"),
 ])
 def test_replay_refuses_bad_corruption_options_in_one_line(tiny_bundle, capsys, args, message):
     assert main(["replay", "--bundle", str(tiny_bundle), "--data", SHORT, "--quiet", *args]) == 1
@@ -206,3 +207,4 @@ def test_tsne_keeps_each_sets_points_apart_when_they_differ():
     between = np.linalg.norm(pts["a"].mean(0) - pts["b"].mean(0))
     within = np.linalg.norm(pts["a"] - pts["a"].mean(0), axis=1).mean()
     assert between > 2 * within
+
