@@ -208,3 +208,26 @@ def test_tsne_keeps_each_sets_points_apart_when_they_differ():
     within = np.linalg.norm(pts["a"] - pts["a"].mean(0), axis=1).mean()
     assert between > 2 * within
 
+
+
+def test_monitor_figures_reach_frames_csv_and_the_report(tiny_bundle, tmp_path, capsys):
+    import csv
+
+    from edge_runtime.monitor import AccuracyMonitor, MonitorConfig
+
+    report = tmp_path / "report"
+    _, res = _replay(capsys, "--bundle", str(tiny_bundle), "--data", TINY_STREAM.replace("frames=6", "frames=20"),
+                     "--trials", "1", "--methods", "none,lz-lsm", "--report", str(report))
+    with open(report / "frames.csv") as fh:
+        rows = [r for r in csv.DictReader(fh) if r["method"] == "lz-lsm"]
+    probes = [r for r in rows if r["heldout_err_adapted_mm"]]
+    expected = [k for k in range(20) if AccuracyMonitor(MonitorConfig()).is_probe(k)]
+    assert len(expected) >= 3 and [int(r["frame"]) for r in probes] == expected  # the engine's probe frames
+    for r in probes:
+        assert float(r["heldout_err_adapted_mm"]) > 0 and float(r["heldout_err_source_mm"]) > 0
+        assert float(r["heldout_points"]) > 0 and float(r["mae_mm"]) > 0  # beside the true error
+    faith = res["methods"]["lz-lsm"]["monitor"]
+    assert faith["probes"] == len(expected) and -1 <= faith["r_error"] <= 1
+    assert "monitor" not in res["methods"]["none"]
+    assert "Accuracy monitor" in (report / "report.md").read_text()
+    assert (report / "monitor.png").stat().st_size > 10_000
