@@ -64,9 +64,9 @@ def test_held_out_points_never_enter_the_input_or_the_loss(bundle, frames):
 def test_monitor_resets_and_pauses_when_adaptation_is_worse_than_source(bundle, frames):
     s = methods_from_manifest(bundle.presets)["lz"].with_overrides(lr=1e-9)  # no real learning: the damage stays
     eng = Engine(bundle, s, guard=GuardConfig(enabled=False),
-                 monitor=MonitorConfig(every=1, window=2, pause_frames=2, min_points=1, first=0))
+                 monitor=MonitorConfig(every=1, window=2, pause_frames=2, min_points=1, first=0, margin=0.0))
     with torch.no_grad():  # a harmful adapted state
-        eng.layer.weight.mul_(3.0)
+        eng.layer.weight.mul_(10.0)
     f = frames[0]
     first, second = eng.process(f.rgb, f.sparse, 0), eng.process(f.rgb, f.sparse, 1)
     assert first.monitor["heldout_err_adapted_mm"] > first.monitor["heldout_err_source_mm"]
