@@ -263,7 +263,7 @@ class Engine:
         names = self._inputs[graph]
         if source:
             feeds = {n: v.numpy() for n, v in self._source.items() if n in names}
-            return {**feeds, **({BN_ALPHA: np.float32(0.0)} if BN_ALPHA in names else {})}
+            return {**feeds, **({BN_ALPHA: np.asarray(0.0, np.float32)} if BN_ALPHA in names else {})}
         feeds = {n: p.detach().numpy() for n, p in self.bn.items() if n in names}
         feeds.update({n: v for n, v in self.bn_stats.items() if n in names})
         if BN_ALPHA in names:

@@ -84,3 +84,13 @@ def test_pause_doubles_while_the_monitor_keeps_acting():
     assert mon.record(9.0, 9.0, 50, index=14) is None  # a good window: the next pause is short again
     assert mon.record(10.0, 9.0, 50, index=15) and not mon.paused(20)
     assert mon.record(20.0, 9.0, 5, index=30) is None  # too few held-out points: not counted
+
+
+@pytest.mark.parametrize("name", ["proxytta", "bn-adapt-loss"])
+def test_probe_frames_run_on_the_full_variant(bundle, frames, name):
+    """The source prediction of a probe feeds the full graphs' BN inputs (source statistics, α = 0) as arrays."""
+    s = methods_from_manifest(bundle.presets)[name]
+    eng = Engine(bundle, s, monitor=MonitorConfig(every=1, holdout=0.3, first=0, min_points=1))
+    res = [eng.process(f.rgb, f.sparse, k) for k, f in enumerate(frames[:2])]
+    assert all(r.monitor is not None and r.monitor["heldout_err_source_mm"] > 0 for r in res)
+    assert all(np.isfinite(r.depth).all() for r in res) and eng.stats.monitor_probes == 2
