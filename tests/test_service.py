@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -50,21 +51,26 @@ def test_sigterm_while_the_source_blocks_exits_within_5_s_with_the_state_saved(t
     cmd = [sys.executable, "-m", "proxytta.cli", "run", "--bundle", str(tiny_bundle), "--source",
            f"cam:{shm_video}?fx=60&timeout=1", "--state", str(state), "--state-every", "100000",
            "--status-every-s", "0.01", "--method", "lz"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+    # stderr to a file, not a pipe: nobody reads it while the loop runs, and a full pipe would block the service
+    err_log = tmp_path / "stderr.log"
+    with open(err_log, "w") as err_fh:
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err_fh, text=True, cwd=REPO)
     try:
         deadline = time.monotonic() + 120
         line = ""
-        while "[1 frames]" not in line and time.monotonic() < deadline:  # it adapts on the camera's frames
+        adapted = re.compile(r"^\[[1-9]\d* frames\]")  # a status line after at least one adapted frame
+        while not adapted.match(line) and time.monotonic() < deadline:  # it adapts on the camera's frames
             line = proc.stdout.readline()
-            assert line or proc.poll() is None, proc.stderr.read()
-        assert "[1 frames]" in line
+            assert line or proc.poll() is None, err_log.read_text()
+        assert adapted.match(line), line
         shm_video.rename(shm_video.with_suffix(".gone"))  # the camera is gone: the source waits for it, forever
         time.sleep(2.0)
         assert proc.poll() is None
         t0 = time.monotonic()
         proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=30)
+        out, _ = proc.communicate(timeout=30)
         elapsed = time.monotonic() - t0
+        err = err_log.read_text()
     finally:
         if proc.poll() is None:
             proc.kill()
