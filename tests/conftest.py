@@ -64,4 +64,9 @@ def tiny_bundle(tmp_path_factory):
     model, heads = tiny_model()
     out = tmp_path_factory.mktemp("bundle") / "tiny"
     export_bundle(model, heads, *TINY_SIZE, out, parity_uri=TINY_STREAM, progress=False)
+    # the very weights the bundle was exported from, beside it (`--model` of the torch backend): a model rebuilt later
+    # can differ in the last bit of its BN statistics when another test changed torch's thread count
+    from export.model import save_model
+
+    save_model(model, heads, out.parent / "model")
     return out

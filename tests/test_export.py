@@ -74,7 +74,7 @@ def test_graph_io_follows_the_contract(exported):
     assert names("adapt_step.onnx", "outputs") == ["loss", "loss_z", "loss_sm", "loss_proxy", "depth",
                                                    "grad_adapted_feature"]
     # the proxy path of the full variant uses only the BNs before the proxy feature (fuse4, fuse8, mix8)
-    proxy_bn = [n for n in names("proxy_target_full.onnx", "inputs") if n.startswith("bn.")]
+    proxy_bn = [n for n in names("proxy_target_full.onnx", "inputs") if n.startswith("bn.") and n != "bn.alpha"]
     assert proxy_bn and all(n.split(".")[1] in ("fuse4", "fuse8", "mix8") for n in proxy_bn)
     props = {p.key: p.value for p in onnx.load(str(path / "adapt_step_full.onnx")).metadata_props}
     assert props["variant"] == "full" and props["graph_role"] == "adapt_step" and props["input_size"] == f"{H}x{W}"

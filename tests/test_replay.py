@@ -7,7 +7,7 @@ import pytest
 
 from edge_runtime.metrics import depth_metrics, mean_metrics
 from proxytta.cli import main
-from tests.conftest import TINY_STREAM, tiny_model
+from tests.conftest import TINY_STREAM
 
 
 def test_metrics_against_a_hand_computed_case():
@@ -56,27 +56,21 @@ def test_replay_command_json_table_and_report(tiny_bundle, tmp_path, capsys):
 
 
 def test_torch_backend_agrees_with_onnx_within_one_percent(tiny_bundle, tmp_path, capsys):
-    from export.model import save_model
-
-    model, heads = tiny_model()
-    save_model(model, heads, tmp_path / "model")
+    model_dir = tiny_bundle.parent / "model"  # the weights the bundle was exported from (conftest)
     common = ["--bundle", str(tiny_bundle), "--data", TINY_STREAM, "--trials", "1", "--methods",
               "none,lz-lsm,proxytta-fast,proxytta"]
     _, onnx_res = _replay(capsys, *common)
-    _, torch_res = _replay(capsys, *common, "--backend", "torch", "--model", str(tmp_path / "model"))
+    _, torch_res = _replay(capsys, *common, "--backend", "torch", "--model", str(model_dir))
     for name, e in onnx_res["methods"].items():
         a, b = e["mae_mm"]["mean"], torch_res["methods"][name]["mae_mm"]["mean"]
         assert abs(a - b) / b < 0.01, (name, a, b)
 
 
 def test_torch_only_methods_run_on_the_torch_backend(tiny_bundle, tmp_path, capsys):
-    from export.model import save_model
-
-    model, heads = tiny_model()
-    save_model(model, heads, tmp_path / "model")
+    model_dir = tiny_bundle.parent / "model"  # the weights the bundle was exported from (conftest)
     _, res = _replay(capsys, "--bundle", str(tiny_bundle), "--data", TINY_STREAM.replace("frames=6", "frames=2"),
                      "--trials", "1", "--methods", "bn-adapt,cotta", "--backend", "torch",
-                     "--model", str(tmp_path / "model"))
+                     "--model", str(model_dir))
     assert set(res["methods"]) == {"bn-adapt", "cotta"}
 
 
@@ -182,13 +176,10 @@ def test_monitor_faithfulness_by_hand():
 
 
 def test_report_draws_the_proxy_embedding_figure_from_the_bundles_source_model(tiny_bundle, tmp_path, capsys):
-    from export.model import save_model
-
-    model, heads = tiny_model()
-    save_model(model, heads, tmp_path / "model")
+    model_dir = tiny_bundle.parent / "model"  # the weights the bundle was exported from (conftest)
     report = tmp_path / "report"
     _replay(capsys, "--bundle", str(tiny_bundle), "--data", SHORT, "--trials", "1", "--methods", "none,proxytta-fast",
-            "--model", str(tmp_path / "model"), "--lr", "1e-2", "--report", str(report))
+            "--model", str(model_dir), "--lr", "1e-2", "--report", str(report))
     emb = json.loads((report / "results.json").read_text())["embedding"]
     assert emb["method"] == "proxytta-fast" and emb["frame"] == 2 and emb["pixels"] == 48  # every pixel of the 6×8 map
     assert emb["cos_after"] != pytest.approx(emb["cos_before"], abs=1e-6)  # the adapted layer moved the vectors
