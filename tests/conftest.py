@@ -70,3 +70,20 @@ def tiny_bundle(tmp_path_factory):
 
     save_model(model, heads, out.parent / "model")
     return out
+
+
+@pytest.fixture(scope="module")
+def bundle(tiny_bundle):
+    """The tiny bundle, loaded (engine tests)."""
+    from edge_runtime.bundle import load_bundle
+
+    return load_bundle(tiny_bundle)
+
+
+@pytest.fixture(scope="module")
+def frames():
+    """The frames of TINY_STREAM, read once per module."""
+    from adapters import open_source
+
+    src = open_source(TINY_STREAM)
+    return [src[i] for i in range(len(src))]

@@ -3,8 +3,6 @@ import numpy as np
 import pytest
 import torch
 
-from adapters import open_source
-from edge_runtime.bundle import load_bundle
 from edge_runtime.engine import Engine
 from edge_runtime.guard import GuardConfig
 from edge_runtime.methods import DUA, methods_from_manifest
@@ -12,16 +10,6 @@ from edge_runtime.monitor import MonitorConfig
 from export.torch_backend import TorchBackend
 from tests.conftest import TINY_STREAM, tiny_model
 
-
-@pytest.fixture(scope="module")
-def bundle(tiny_bundle):
-    return load_bundle(tiny_bundle)
-
-
-@pytest.fixture(scope="module")
-def frames():
-    src = open_source(TINY_STREAM)
-    return [src[i] for i in range(len(src))]
 
 
 def spec(bundle, name, **kw):

@@ -3,24 +3,12 @@ import numpy as np
 import pytest
 import torch
 
-from adapters import open_source
-from edge_runtime.bundle import load_bundle
 from edge_runtime.engine import Engine
 from edge_runtime.guard import GuardConfig
 from edge_runtime.methods import methods_from_manifest
 from edge_runtime.monitor import AccuracyMonitor, MonitorConfig
 from tests.conftest import TINY_STREAM
 
-
-@pytest.fixture(scope="module")
-def bundle(tiny_bundle):
-    return load_bundle(tiny_bundle)
-
-
-@pytest.fixture(scope="module")
-def frames():
-    src = open_source(TINY_STREAM)
-    return [src[i] for i in range(len(src))]
 
 
 class Recording:
