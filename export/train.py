@@ -50,6 +50,7 @@ class TrainPreset:
     model: dict[str, Any] = field(default_factory=dict)
     seed: int = 0
     augment: bool = False  # photometric + per-sample sparse density/pattern augmentation (SparseAugment)
+    init: str | None = None  # a model folder (relative to the repository) whose matching weights start stage 0
 
 
 # the real target streams (tum_fr1_rpy_late, tum_fr1_desk, NYU) are never trained on
@@ -91,6 +92,12 @@ PRESETS: dict[str, TrainPreset] = {
     "sim2real": TrainPreset("sim2real", train=SOURCE_TRAIN[:1], val=SOURCE_VAL[:1], batch=8,
                             stage0=StageConfig(4, 200, 2e-3), stage_a=StageConfig(1, 100, 1e-3),
                             stage_b=StageConfig(1, 100, 1e-3), model=GUIDED, augment=True),
+    # the camera-guided default candidate: the guided network warm-started from the plain EdgeDC of models/default,
+    # trained on the guided recipe's sources and augmentation
+    "camera": TrainPreset("camera", train=SOURCE_TRAIN,
+                          val=SOURCE_VAL, batch=8, stage0=StageConfig(12, 250, 1e-3),
+                          stage_a=StageConfig(1, 150, 1e-3), stage_b=StageConfig(2, 150, 1e-3), model=GUIDED,
+                          augment=True, init="models/default"),
     # for tests and smoke runs: seconds, not minutes
     "tiny": TrainPreset(
         "tiny", size=(48, 64), crop=None, batch=4,
@@ -284,6 +291,23 @@ class Stage:
             save_state(self.ckpt, {**tensors, **opt_t}, {"stage": self.name, "epoch": epoch + 1, "optimizer": opt_meta})
 
 
+def warm_start(model: torch.nn.Module, model_dir: Path) -> int:
+    """Copy every weight of `model_dir`'s network whose name and shape match into `model` (a warm start: the new
+    modules, e.g. the propagation head, keep their initialisation). Returns how many tensors were copied."""
+    from safetensors.torch import load_file
+
+    path = model_dir / "model.safetensors"
+    if not path.is_file():
+        raise KitError(f"{path}: missing (the preset's `init` names a model folder to start from)")
+    own = model.state_dict()
+    found = {k: v for k, v in load_file(str(path)).items() if k in own and own[k].shape == v.shape}
+    if not found:
+        raise KitError(f"{path}: no weight matches the preset's network (a different architecture?)")
+    model.load_state_dict(found, strict=False)
+    print(f"warm start: {len(found)} of {len(own)} tensors from {model_dir}")
+    return len(found)
+
+
 def train(preset: TrainPreset, out: str | Path, progress: bool = True) -> dict[str, Any]:
     """Run stages 0, a, b; write the model folder; return the figures for the model card."""
     out = Path(out)
@@ -303,6 +327,8 @@ def train(preset: TrainPreset, out: str | Path, progress: bool = True) -> dict[s
     val_bank = FrameBank(preset.val, progress, cache_dir=out / "checkpoints" / "frames")
     model = build_network(ModelConfig(profile=preset.profile, **preset.model), where=f"preset {preset.name}")
     heads = ProxyHeads(model.proxy_channels, model.cfg.proxy_hidden, model.cfg.proxy_out, model.cfg.tau)
+    if preset.init:
+        warm_start(model, REPO / preset.init)
     rng = np.random.default_rng(preset.seed)
 
     sparse_aug = SparseAugment() if preset.augment else None
