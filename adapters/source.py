@@ -262,18 +262,18 @@ class RecordedSource(FrameSource):
 # scheme -> module that defines `open_source(uri: SourceURI) -> FrameSource`; imported on first use so that
 # opening a TUM folder never imports depthai or pyserial.
 SCHEMES: dict[str, str] = {
-    "tum": "adapters.readers.tum",
-    "nyu": "adapters.readers.nyu",
-    "7scenes": "adapters.readers.sevenscenes",
-    "kitti-raw": "adapters.readers.kitti",
-    "kitti-dc": "adapters.readers.kitti",
-    "void": "adapters.readers.void",
-    "graspnet": "adapters.readers.graspnet",
-    "folder": "adapters.recording",
-    "synthetic": "adapters.synthetic",
-    "cam": "adapters.camera",
-    "oak": "adapters.oak",
-    "serial": "adapters.serial_sensors",
+    "tum": "proxytta_edge.adapters.readers.tum",
+    "nyu": "proxytta_edge.adapters.readers.nyu",
+    "7scenes": "proxytta_edge.adapters.readers.sevenscenes",
+    "kitti-raw": "proxytta_edge.adapters.readers.kitti",
+    "kitti-dc": "proxytta_edge.adapters.readers.kitti",
+    "void": "proxytta_edge.adapters.readers.void",
+    "graspnet": "proxytta_edge.adapters.readers.graspnet",
+    "folder": "proxytta_edge.adapters.recording",
+    "synthetic": "proxytta_edge.adapters.synthetic",
+    "cam": "proxytta_edge.adapters.camera",
+    "oak": "proxytta_edge.adapters.oak",
+    "serial": "proxytta_edge.adapters.serial_sensors",
 }
 
 
@@ -281,7 +281,7 @@ def open_source(uri: str | SourceURI, **query: Any) -> FrameSource:
     """Open any source by URI; keyword arguments override query parameters (e.g. seed=3)."""
     raw = uri.raw if isinstance(uri, SourceURI) else uri
     if "+serial:" in raw:  # a camera paired with a range sensor: the pairing module splits the two URIs
-        return importlib.import_module("adapters.paired").open_paired(raw, **query)
+        return importlib.import_module("proxytta_edge.adapters.paired").open_paired(raw, **query)
     parsed = uri if isinstance(uri, SourceURI) else SourceURI.parse(uri)
     if query:
         parsed = parsed.with_query(**query)
@@ -289,4 +289,4 @@ def open_source(uri: str | SourceURI, **query: Any) -> FrameSource:
         raise SourceError(f"'{parsed.raw}': unknown scheme '{parsed.scheme}' (known: {', '.join(sorted(SCHEMES))})")
     module = importlib.import_module(SCHEMES[parsed.scheme])
     # `corrupt=NAME:SEVERITY` (a COMMON key): the image shifts, whatever the source (adapters/corruptions.py)
-    return importlib.import_module("adapters.corruptions").with_corruption(module.open_source(parsed))
+    return importlib.import_module("proxytta_edge.adapters.corruptions").with_corruption(module.open_source(parsed))

@@ -15,7 +15,7 @@ valid pixels (never interpolated); 0 means no measurement. Specs (`make_sampler`
   so the clusters still cover the image and the count stays close to N. Clustering uses `init="random"`,
   `n_init=1`, 3 epochs, one thread and a `random_state` drawn from the rng, so a given rng gives a given map.
   Ties in the response are broken in a random (rng) order, not by pixel position.
-  Measured with `OMP_NUM_THREADS=1 taskset -c 1 python -m adapters.sparse --bench` (480×640 synthetic frame,
+  Measured with `OMP_NUM_THREADS=1 taskset -c 1 python -m proxytta_edge.adapters.sparse --bench` (480×640 synthetic frame,
   N=1536): ~90 ms on one core, ≥ 0.98·N points, mean nearest-neighbour spacing ~9 px (without the
   suppression: ~170 ms and ~3 px, i.e. clumps).
 - `uniform:FRACTION` — round(FRACTION·#valid) valid pixels drawn without replacement.
@@ -201,4 +201,4 @@ def _bench(spec: str = "harris", height: int = 480, width: int = 640, runs: int 
 
 if __name__ == "__main__":
     print(_bench(*(sys.argv[2:3] or ["harris"])) if sys.argv[1:2] == ["--bench"] else
-          "usage: python -m adapters.sparse --bench [SPEC]")
+          "usage: python -m proxytta_edge.adapters.sparse --bench [SPEC]")

@@ -20,7 +20,7 @@ shot and read noise), color (white-balance cast and hue rotation), blur (Gaussia
 noise (strong Gaussian plus salt and pepper), texture (a fraction `strength` of the surfaces, room shell first, gets a
 texture family the source never uses: bricks, dots, marble, diagonal tiles).
 
-Speed, measured on this machine's CPU with `OMP_NUM_THREADS=1 taskset -c 1 python -m adapters.synthetic --bench
+Speed, measured on this machine's CPU with `OMP_NUM_THREADS=1 taskset -c 1 python -m proxytta_edge.adapters.synthetic --bench
 --frames 150 [--shift S]` (240×320, frames spread over two rooms, render_frame only): 57 frames/s with shift=none
 or fog, 44 with texture, 39 with night. Through `open_source("synthetic:indoor?frames=60")` with the default
 harris sparse sampling, 30 frames/s on one core.
@@ -608,7 +608,7 @@ def bench(height: int, width: int, frames: int, shift: str, seed: int = 0) -> fl
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m adapters.synthetic", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m proxytta_edge.adapters.synthetic", description=__doc__.splitlines()[0])
     ap.add_argument("--bench", action="store_true", help="print rendering frames/s")
     ap.add_argument("--size", default="240x320")
     ap.add_argument("--frames", type=int, default=60)

@@ -1,7 +1,7 @@
 """Benchmark pieces that belong to the device side: the work per frame counted from the ONNX graphs, the
 machine's measured matmul peak, and a runtime-only worker process for peak memory and start-up time.
 
-Run as `python -m edge_runtime.bench --bundle B [--frames N] [--threads T] [--method M] [--frames-file F]`: it
+Run as `python -m proxytta_edge.edge_runtime.bench --bundle B [--frames N] [--threads T] [--method M] [--frames-file F]`: it
 imports only the device side (never `export`, nor the torch reference, nor a data source), processes N frames (from
 F, written by `save_frames`, else one random frame) and prints one JSON line with its peak resident memory, import
 and start-up (bundle load → first prediction) times. `proxytta bench` runs it in a subprocess."""
@@ -160,7 +160,7 @@ def _random_frame(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _worker(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="python -m edge_runtime.bench")
+    p = argparse.ArgumentParser(prog="python -m proxytta_edge.edge_runtime.bench")
     p.add_argument("--bundle", required=True)
     p.add_argument("--method", default="proxytta-fast")
     p.add_argument("--mode", default="adapt-then-predict")
@@ -192,16 +192,16 @@ def _worker(argv: list[str]) -> int:
     print(json.dumps({
         "method": args.method, "peak_rss_mb": peak_rss_mb(), "import_ms": import_ms, "startup_ms": startup_ms,
         "frame_ms": float(np.median(totals)) if totals else None,
-        "export_imported": any(m == "export" or m.startswith("export.") for m in mods),
+        "export_imported": any(m == "proxytta_edge.export" or m.startswith("proxytta_edge.export.") for m in mods),
         "torch_onnx_imported": "torch.onnx" in mods or "onnxscript" in mods,
         "sympy_imported": "sympy" in mods}))
     return 0
 
 
 if __name__ == "__main__":
-    from adapters.errors import KitError
+    from proxytta_edge.adapters.errors import KitError
 
     try:
         sys.exit(_worker(sys.argv[1:]))
     except KitError as exc:  # a bad argument is one line, as from the proxytta command
-        sys.exit(f"python -m edge_runtime.bench: error: {exc}")
+        sys.exit(f"python -m proxytta_edge.edge_runtime.bench: error: {exc}")

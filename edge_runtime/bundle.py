@@ -13,7 +13,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from adapters.errors import KitError
+from proxytta_edge.adapters.errors import KitError
 
 SCHEMA = "proxytta-bundle/1"
 VARIANTS = ("fast", "full")

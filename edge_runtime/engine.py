@@ -86,7 +86,7 @@ class EngineStats:
 
 
 def _kit_error(msg: str) -> Exception:
-    from adapters.errors import KitError
+    from proxytta_edge.adapters.errors import KitError
 
     return KitError(msg)
 

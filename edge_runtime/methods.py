@@ -70,7 +70,7 @@ class MethodSpec:
         missing = [f.name for f in dataclasses.fields(cls) if f.name not in base and
                    f.default is dataclasses.MISSING]
         if missing:
-            from adapters.errors import KitError
+            from proxytta_edge.adapters.errors import KitError
 
             raise KitError(f"method preset '{d.get('name', '?')}': field(s) {', '.join(missing)} missing")
         return cls(**base)
@@ -144,7 +144,7 @@ def method_table(profile: str = "indoor") -> dict[str, MethodSpec]:
 def get_method(name: str, profile: str = "indoor", table: dict[str, MethodSpec] | None = None) -> MethodSpec:
     table = table or method_table(profile)
     if name not in table:
-        from adapters.errors import KitError
+        from proxytta_edge.adapters.errors import KitError
 
         raise KitError(f"unknown method '{name}' (known: {', '.join(table)})")
     return table[name]

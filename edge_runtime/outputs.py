@@ -17,7 +17,7 @@ PREDICTION_SCALE = 1000  # predictions are stored in millimetres (uint16: up to 
 class LiveOutputs:
     def __init__(self, record: str | None, predictions: str | None, preview: str | None, manifest: dict[str, Any],
                  *, background: bool = True, report=print):
-        from adapters.recording import RecordingWriter
+        from proxytta_edge.adapters.recording import RecordingWriter
 
         self._report = report
         self.errors: dict[str, str] = {}
@@ -44,7 +44,7 @@ class LiveOutputs:
     def write(self, raw_frame: Any, frame: Any, depth: np.ndarray, n: int) -> None:
         import cv2
 
-        from adapters.errors import KitError
+        from proxytta_edge.adapters.errors import KitError
 
         if self.writer is not None:
             try:
@@ -53,7 +53,7 @@ class LiveOutputs:
                 self._fail("record", exc)
                 self.writer = None
         if self.pred_dir is not None:
-            from adapters.atomic import atomic_write_bytes
+            from proxytta_edge.adapters.atomic import atomic_write_bytes
 
             try:
                 mm = np.clip(depth * PREDICTION_SCALE, 0, 65535).astype(np.uint16)

@@ -15,7 +15,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from adapters.errors import KitError
+from proxytta_edge.adapters.errors import KitError
 
 from .methods import MethodSpec
 

@@ -51,8 +51,8 @@ def replay(uri: str, methods: list[MethodSpec], factory: BackendFactory, *, tria
     `corrupt_sparse` re-samples the sparse input on the corrupted image (else it stays the clean frame's)."""
     from tqdm import tqdm
 
-    from adapters import open_source
-    from adapters.source import require_recorded
+    from proxytta_edge.adapters import open_source
+    from proxytta_edge.adapters.source import require_recorded
 
     require_recorded(uri, "replay needs a recording with ground truth")
     rows: list[dict[str, Any]] = []
@@ -70,7 +70,7 @@ def replay(uri: str, methods: list[MethodSpec], factory: BackendFactory, *, tria
         for k in bar:
             frame = source[k]
             if frame.gt is None:
-                from adapters.errors import KitError
+                from proxytta_edge.adapters.errors import KitError
 
                 raise KitError(f"{uri} frame {frame.index}: no ground truth to evaluate against")
             for name, backend in backends.items():

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from adapters.atomic import atomic_path, atomic_write_text
+from proxytta_edge.adapters.atomic import atomic_path, atomic_write_text
 
 from .replay import MONITOR_KEYS, ReplayResult, format_robustness, format_table
 

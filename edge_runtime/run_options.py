@@ -16,7 +16,7 @@ import textwrap
 from dataclasses import dataclass
 from typing import Any, Iterable
 
-from adapters.errors import KitError
+from proxytta_edge.adapters.errors import KitError
 
 from .guard import GuardConfig
 
@@ -274,7 +274,7 @@ def render_config_example() -> str:
     lines = ["# proxytta run --config /etc/proxytta/config.toml",
              "# Everything `proxytta run` takes; command-line options override these. A wrong key, type or value",
              "# out of range is refused (with its line) before any device is opened. Generated from",
-             "# edge_runtime/run_options.py (python -m edge_runtime.run_options > deploy/config.example.toml).",
+             "# edge_runtime/run_options.py (python -m proxytta_edge.edge_runtime.run_options > deploy/config.example.toml).",
              ""]
     heads = {"run": "", "method": "overrides of the bundle's preset for the chosen method",
              "guard": "the divergence guard: restore the source weights when adaptation runs away",

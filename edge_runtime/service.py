@@ -29,7 +29,7 @@ from collections import deque
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
-from adapters.errors import KitError
+from proxytta_edge.adapters.errors import KitError
 
 from .run_options import RunOptions, resolve_method
 
@@ -156,7 +156,7 @@ class Service:
         return self.engine
 
     def _resume(self, state: str) -> None:
-        from adapters.atomic import remove_stale_temps
+        from proxytta_edge.adapters.atomic import remove_stale_temps
 
         from .statefile import move_aside
 
@@ -190,7 +190,7 @@ class Service:
     def run(self) -> int:
         """Run until the stream ends, `frames` are done or stop(); 0 on a normal end. ServiceError when it must
         end early (the state is saved first)."""
-        from adapters import open_source
+        from proxytta_edge.adapters import open_source
 
         from .outputs import LiveOutputs
 
@@ -242,7 +242,7 @@ class Service:
         return False
 
     def _loop(self, frames: queue.Queue, H: int, W: int) -> None:
-        from adapters.frame import center_crop_to_aspect, resize_frame
+        from proxytta_edge.adapters.frame import center_crop_to_aspect, resize_frame
 
         o = self.opts
         errors = frame_errors()

@@ -10,8 +10,8 @@ from typing import Any
 
 import torch
 
-from adapters.atomic import atomic_path, fsync_dir
-from adapters.errors import KitError
+from proxytta_edge.adapters.atomic import atomic_path, fsync_dir
+from proxytta_edge.adapters.errors import KitError
 
 FORMAT = "proxytta-state/1"
 

@@ -13,9 +13,9 @@ from typing import Any
 
 import torch
 
-from adapters.errors import KitError
+from proxytta_edge.adapters.errors import KitError
 
-ARCHS = {"edgedc": "export.model:EdgeDC", "msgchn": "export.msgchn:MSGCHN"}
+ARCHS = {"edgedc": "proxytta_edge.export.model:EdgeDC", "msgchn": "proxytta_edge.export.msgchn:MSGCHN"}
 CONTRACT = ("encode", "adapt", "decode", "proxy_feature", "decoder_modules", "decoder_batchnorms", "null_image")
 
 

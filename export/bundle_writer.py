@@ -21,12 +21,12 @@ from typing import Any, Iterable
 import numpy as np
 import torch
 
-from adapters.atomic import atomic_path, atomic_write_text
-from adapters.errors import KitError
-from edge_runtime.bundle import (ADAPTER_FILE, BN_PREFIX, ENCODE_OUTPUTS, MANIFEST, NULL_FEATURE_FILE,
+from proxytta_edge.adapters.atomic import atomic_path, atomic_write_text
+from proxytta_edge.adapters.errors import KitError
+from proxytta_edge.edge_runtime.bundle import (ADAPTER_FILE, BN_PREFIX, ENCODE_OUTPUTS, MANIFEST, NULL_FEATURE_FILE,
                                  PARITY_FILE, PREDICT_INPUTS, SCHEMA, VARIANTS, graph_file, load_bundle, role_of,
                                  sha256_file)
-from edge_runtime.methods import method_table
+from proxytta_edge.edge_runtime.methods import method_table
 
 from .model import EdgeDC, count_parameters, to_tensors
 from .onnx_export import (GraphSpec, adapt_step_spec, bn_param_names, bn_stat_values, bn_values, encode_spec,
@@ -69,7 +69,7 @@ def default_parity_uri(height: int, width: int) -> str:
 
 
 def read_frames(uri: str, height: int, width: int, limit: int | None = None) -> list:
-    from adapters.source import open_source
+    from proxytta_edge.adapters.source import open_source
 
     frames = []
     with open_source(uri, size=f"{height}x{width}") as src:
@@ -298,7 +298,7 @@ def export_bundle(model: EdgeDC, heads: ProxyHeads | None, height: int, width: i
     """Export a bundle folder; returns its path, manifest and the verify checks run on it."""
     from tqdm import tqdm
 
-    from edge_runtime.verify import parity_figures, run_checks
+    from proxytta_edge.edge_runtime.verify import parity_figures, run_checks
 
     t0 = time.perf_counter()
     opset = DEFAULT_OPSET if opset is None else opset

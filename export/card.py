@@ -9,8 +9,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from edge_runtime.baselines import nearest_fill
-from edge_runtime.metrics import depth_metrics, mean_metrics
+from proxytta_edge.edge_runtime.baselines import nearest_fill
+from proxytta_edge.edge_runtime.metrics import depth_metrics, mean_metrics
 
 from .model import ContractNet, EdgeDC, ModelConfig, count_parameters
 from .train import REAL_DATA, FrameBank, evaluate, proxy_loss
@@ -160,7 +160,7 @@ def write_card(out_dir: Path, command: str, summary: dict[str, Any], figures: di
     lines += ["", "Reproduce: the command above (it resumes from checkpoints), then "
               f"`proxytta sensitivity --model {out_dir} --data URI` for any row.", ""]
     text = "\n".join(lines)
-    from adapters.atomic import atomic_write_text
+    from proxytta_edge.adapters.atomic import atomic_write_text
 
     atomic_write_text(out_dir / "MODEL_CARD.md", text)
     atomic_write_text(out_dir / "metrics.json", json.dumps(figures, indent=2))

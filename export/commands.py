@@ -36,8 +36,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from adapters.errors import KitError
-    from edge_runtime.verify import format_table
+    from proxytta_edge.adapters.errors import KitError
+    from proxytta_edge.edge_runtime.verify import format_table
 
     from .bundle_writer import export_bundle
     from .model import load_model

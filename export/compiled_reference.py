@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from edge_runtime.methods import MethodSpec
+from proxytta_edge.edge_runtime.methods import MethodSpec
 
 from .model import EdgeDC
 from .proxy import ProxyHeads

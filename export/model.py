@@ -23,7 +23,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from edge_runtime.layer import make_adaptation_layer
+from proxytta_edge.edge_runtime.layer import make_adaptation_layer
 
 from .profiles import Profile, get_profile
 
@@ -275,7 +275,7 @@ def save_model(model: ContractNet, heads: nn.Module | None, out_dir: str | Path,
     """Weights in safetensors, config as JSON (with the architecture), written atomically."""
     from safetensors.torch import save_file
 
-    from adapters.atomic import atomic_path, atomic_write_text
+    from proxytta_edge.adapters.atomic import atomic_path, atomic_write_text
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -294,7 +294,7 @@ def load_model(model_dir: str | Path, arch: str | None = None) -> tuple[Contract
     comes from the config's `arch`; `arch` (a command's --arch) must agree with it."""
     from safetensors.torch import load_file
 
-    from adapters.errors import KitError
+    from proxytta_edge.adapters.errors import KitError
 
     from .archs import build_network
     from .proxy import ProxyHeads

@@ -17,7 +17,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from edge_runtime.layer import make_adaptation_layer
+from proxytta_edge.edge_runtime.layer import make_adaptation_layer
 
 from .model import IMAGE_MEAN, IMAGE_STD, ContractNet, Encoded, ModelConfig, conv_bn, up_bn
 

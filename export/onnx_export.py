@@ -32,7 +32,7 @@ import torch
 import torch.nn as nn
 from torch.func import functional_call
 
-from edge_runtime.bundle import (ADAPT_INPUTS, ADAPT_OUTPUTS, BN_ALPHA, BN_BATCH_PREFIX, BN_PREFIX, ENCODE_INPUTS,
+from proxytta_edge.edge_runtime.bundle import (ADAPT_INPUTS, ADAPT_OUTPUTS, BN_ALPHA, BN_BATCH_PREFIX, BN_PREFIX, ENCODE_INPUTS,
                                  ENCODE_OUTPUTS, GRAD_BN_PREFIX, PREDICT_INPUTS, PREDICT_OUTPUTS, PROXY_INPUTS,
                                  PROXY_OUTPUTS, graph_file)
 

@@ -19,7 +19,7 @@ import torch
 import torch.nn as nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
-from edge_runtime.metrics import depth_metrics, mean_metrics
+from proxytta_edge.edge_runtime.metrics import depth_metrics, mean_metrics
 
 from .model import EdgeDC
 

@@ -17,7 +17,7 @@ from typing import Callable
 import torch
 import torch.nn as nn
 
-from edge_runtime.methods import BN_STREAM_ALL, BN_STREAM_DECODER, COTTA, GRADIENT, WHOLE_MODEL, MethodSpec
+from proxytta_edge.edge_runtime.methods import BN_STREAM_ALL, BN_STREAM_DECODER, COTTA, GRADIENT, WHOLE_MODEL, MethodSpec
 
 from .losses import frame_constants, objective
 from .model import EdgeDC
@@ -218,7 +218,7 @@ class CoTTA(Adaptation):
 def make_adaptation(model: EdgeDC, heads: ProxyHeads | None, spec: MethodSpec, seed: int = 0) -> Adaptation:
     """The registered class of the method's algorithm."""
     if spec.algorithm not in _REGISTRY:
-        from adapters.errors import KitError
+        from proxytta_edge.adapters.errors import KitError
 
         raise KitError(f"method '{spec.name}': unknown algorithm '{spec.algorithm}' (known: {', '.join(_REGISTRY)})")
     return _REGISTRY[spec.algorithm](model, heads, spec, seed)

@@ -5,9 +5,9 @@ import time
 
 import numpy as np
 
-from edge_runtime.engine import EngineStats, FrameResult
-from edge_runtime.guard import Event, GuardConfig
-from edge_runtime.methods import MethodSpec
+from proxytta_edge.edge_runtime.engine import EngineStats, FrameResult
+from proxytta_edge.edge_runtime.guard import Event, GuardConfig
+from proxytta_edge.edge_runtime.methods import MethodSpec
 
 from .model import EdgeDC, to_tensors
 from .proxy import ProxyHeads

@@ -14,9 +14,9 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from adapters.errors import KitError
-from edge_runtime.metrics import depth_metrics, mean_metrics
-from edge_runtime.statefile import load_optimizer_tensors, load_state, optimizer_tensors, save_state
+from proxytta_edge.adapters.errors import KitError
+from proxytta_edge.edge_runtime.metrics import depth_metrics, mean_metrics
+from proxytta_edge.edge_runtime.statefile import load_optimizer_tensors, load_state, optimizer_tensors, save_state
 
 from .archs import build_network
 from .losses import loss_proxy, supervised_loss
@@ -95,7 +95,7 @@ PRESETS: dict[str, TrainPreset] = {
     # the camera-guided default candidate: the guided network warm-started from the plain EdgeDC of models/default,
     # trained on the guided recipe's sources and augmentation
     "camera": TrainPreset("camera", train=SOURCE_TRAIN,
-                          val=SOURCE_VAL, batch=8, stage0=StageConfig(12, 250, 1e-3),
+                          val=SOURCE_VAL, batch=8, stage0=StageConfig(10, 250, 1e-3),
                           stage_a=StageConfig(1, 150, 1e-3), stage_b=StageConfig(2, 150, 1e-3), model=GUIDED,
                           augment=True, init="models/default"),
     # for tests and smoke runs: seconds, not minutes
@@ -117,7 +117,7 @@ def resolve_uri(uri: str) -> str | None:
 
 
 def _load_frames(uri: str, indices: list[int]) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    from adapters import open_source
+    from proxytta_edge.adapters import open_source
 
     src = open_source(uri)
     return [(f.rgb, f.sparse, f.gt) for f in (src[i] for i in indices)]
@@ -143,7 +143,7 @@ class FrameBank:
 
         from tqdm import tqdm
 
-        from adapters import open_source
+        from proxytta_edge.adapters import open_source
 
         self.rgb, self.sparse, self.gt, self.used = [], [], [], []
         workers = workers or min(4, os.cpu_count() or 1)
@@ -177,7 +177,7 @@ class FrameBank:
     def _save_cached(self, path: Path, first: int) -> None:
         from safetensors.numpy import save_file
 
-        from adapters.atomic import atomic_path
+        from proxytta_edge.adapters.atomic import atomic_path
 
         path.parent.mkdir(parents=True, exist_ok=True)
         with atomic_path(path) as tmp:

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from adapters.sparse import lines_sample
+from proxytta_edge.adapters.sparse import lines_sample
 
 
 @dataclass(frozen=True)

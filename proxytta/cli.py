@@ -8,18 +8,18 @@ import sys
 
 # (name, module, one-line help). The module defines `add_arguments(parser)` and `run(args) -> int`.
 COMMANDS: list[tuple[str, str, str]] = [
-    ("data", "adapters.commands", "inspect a source: `data info URI`, `data preview URI --out FILE.png`"),
-    ("train", "export.cmd_train", "train a model on the source domain: stages 0 (pretrain), a (adaptation layer), b (proxy heads)"),
-    ("sensitivity", "export.cmd_sensitivity", "the (I,z) / (I0,z) / (I,z0) sensitivity study of a model on a source"),
-    ("export", "export.commands", "write a bundle (ONNX graphs with gradient graphs) for one input size"),
-    ("verify", "edge_runtime.cmd_verify", "check a bundle: onnx.checker, parity with torch, finite differences"),
-    ("info", "edge_runtime.cmd_info", "show a bundle: graphs, sizes, inputs/outputs by role, presets, figures"),
-    ("replay", "proxytta.cmd_replay", "evaluate adaptation methods on a recorded stream (the main command)"),
-    ("run", "proxytta.cmd_run", "adapt live on a camera / range sensor, with status lines and saved state"),
-    ("record", "proxytta.cmd_record", "record any source to the kit's folder: format"),
-    ("bench", "proxytta.cmd_bench", "time the edge runtime against the pure-torch reference, side by side"),
-    ("sweep", "proxytta.cmd_sweep", "a replay grid (streams × methods × trials × settings) on Ray, resumable, with a report"),
-    ("tune", "proxytta.cmd_tune", "choose each method's preset from a sweep: a preset file or a new bundle"),
+    ("data", "proxytta_edge.adapters.commands", "inspect a source: `data info URI`, `data preview URI --out FILE.png`"),
+    ("train", "proxytta_edge.export.cmd_train", "train a model on the source domain: stages 0 (pretrain), a (adaptation layer), b (proxy heads)"),
+    ("sensitivity", "proxytta_edge.export.cmd_sensitivity", "the (I,z) / (I0,z) / (I,z0) sensitivity study of a model on a source"),
+    ("export", "proxytta_edge.export.commands", "write a bundle (ONNX graphs with gradient graphs) for one input size"),
+    ("verify", "proxytta_edge.edge_runtime.cmd_verify", "check a bundle: onnx.checker, parity with torch, finite differences"),
+    ("info", "proxytta_edge.edge_runtime.cmd_info", "show a bundle: graphs, sizes, inputs/outputs by role, presets, figures"),
+    ("replay", "proxytta_edge.cmd_replay", "evaluate adaptation methods on a recorded stream (the main command)"),
+    ("run", "proxytta_edge.cmd_run", "adapt live on a camera / range sensor, with status lines and saved state"),
+    ("record", "proxytta_edge.cmd_record", "record any source to the kit's folder: format"),
+    ("bench", "proxytta_edge.cmd_bench", "time the edge runtime against the pure-torch reference, side by side"),
+    ("sweep", "proxytta_edge.cmd_sweep", "a replay grid (streams × methods × trials × settings) on Ray, resumable, with a report"),
+    ("tune", "proxytta_edge.cmd_tune", "choose each method's preset from a sweep: a preset file or a new bundle"),
 ]
 
 
@@ -37,7 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from adapters.errors import KitError
+    from proxytta_edge.adapters.errors import KitError
 
     parser = build_parser()
     args = parser.parse_args(argv)

@@ -66,7 +66,7 @@ def _stats(values: list[float]) -> dict[str, float]:
 
 
 def _plan(args: argparse.Namespace, table: dict, variants: list[str]) -> list[tuple[str, str]]:
-    from adapters.errors import KitError
+    from proxytta_edge.adapters.errors import KitError
 
     todo = []
     for name in [m for m in args.methods.split(",") if m]:
@@ -96,9 +96,9 @@ def _side(rows: list[dict[str, float]]) -> dict:
 
 def _worker(args: argparse.Namespace, bundle_path: str, method: str, frames_file: str) -> dict:
     """The runtime alone in a fresh interpreter: never imports `export` (the torch reference) nor a data source."""
-    from adapters.errors import KitError
+    from proxytta_edge.adapters.errors import KitError
 
-    cmd = [sys.executable, "-m", "edge_runtime.bench", "--bundle", bundle_path, "--method", method,
+    cmd = [sys.executable, "-m", "proxytta_edge.edge_runtime.bench", "--bundle", bundle_path, "--method", method,
            "--frames", str(args.worker_frames), "--threads", str(args.threads), "--precision", args.precision,
            "--frames-file", frames_file]
     done = subprocess.run(cmd, capture_output=True, text=True, check=False)
@@ -112,17 +112,17 @@ def run(args: argparse.Namespace) -> int:
     import torch
     from tqdm import tqdm
 
-    from adapters import open_source
-    from adapters.errors import KitError
-    from edge_runtime.bench import frame_flops, matmul_peak_gflops, save_frames
-    from edge_runtime.bundle import load_bundle
-    from edge_runtime.engine import Engine
-    from edge_runtime.methods import methods_from_manifest
-    from edge_runtime.metrics import depth_metrics
-    from export.archs import check_matches_bundle
-    from export.compiled_reference import CompiledTorchBackend
-    from export.model import load_model
-    from export.torch_backend import TorchBackend
+    from proxytta_edge.adapters import open_source
+    from proxytta_edge.adapters.errors import KitError
+    from proxytta_edge.edge_runtime.bench import frame_flops, matmul_peak_gflops, save_frames
+    from proxytta_edge.edge_runtime.bundle import load_bundle
+    from proxytta_edge.edge_runtime.engine import Engine
+    from proxytta_edge.edge_runtime.methods import methods_from_manifest
+    from proxytta_edge.edge_runtime.metrics import depth_metrics
+    from proxytta_edge.export.archs import check_matches_bundle
+    from proxytta_edge.export.compiled_reference import CompiledTorchBackend
+    from proxytta_edge.export.model import load_model
+    from proxytta_edge.export.torch_backend import TorchBackend
 
     if args.frames < 1 or args.warmup < 0 or args.threads < 1:
         raise KitError("--frames and --threads must be ≥ 1, --warmup ≥ 0")
@@ -218,7 +218,7 @@ def _rel(value: float | None, ref: float | None) -> float | None:
 
 
 def _parse_sizes(text: str) -> list[tuple[int, int]]:
-    from adapters.errors import KitError
+    from proxytta_edge.adapters.errors import KitError
 
     sizes = []
     for item in [t for t in text.split(",") if t]:
@@ -236,8 +236,8 @@ def _precision_rows(args: argparse.Namespace, bundle, table: dict, frames: list)
     """Each reduced-precision predict graph of the bundle against float32, alternating per frame on the bench
     frames (encode + predict, no adaptation): predict ms, the speed-up, the MAE change on the frames' ground truth,
     and the change export measured on its parity frames."""
-    from edge_runtime.engine import Engine
-    from edge_runtime.metrics import depth_metrics
+    from proxytta_edge.edge_runtime.engine import Engine
+    from proxytta_edge.edge_runtime.metrics import depth_metrics
 
     graphs = bundle.manifest["variants"].get("fast", {}).get("graphs", {})
     kinds = [k for k in ("fp16", "int8") if f"predict_{k}" in graphs]
@@ -268,11 +268,11 @@ def _size_rows(args: argparse.Namespace, bundle, model, heads, todo: list[tuple[
                workers: dict) -> list[dict]:
     """Per input size: the runtime-only worker (headline method) on the data at that size; a fast-variant bundle is
     exported into a temp folder for every size the bundle is not."""
-    from adapters import open_source
-    from edge_runtime.bench import frame_flops, save_frames
-    from edge_runtime.bundle import load_bundle
-    from edge_runtime.methods import methods_from_manifest
-    from export.bundle_writer import export_bundle
+    from proxytta_edge.adapters import open_source
+    from proxytta_edge.edge_runtime.bench import frame_flops, save_frames
+    from proxytta_edge.edge_runtime.bundle import load_bundle
+    from proxytta_edge.edge_runtime.methods import methods_from_manifest
+    from proxytta_edge.export.bundle_writer import export_bundle
 
     method = HEADLINE.split("/")[0] if any(n == HEADLINE.split("/")[0] for n, _ in todo) else todo[0][0]
     rows = []

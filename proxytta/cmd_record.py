@@ -16,9 +16,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from adapters import open_source
-    from adapters.errors import KitError
-    from adapters.recording import RecordingWriter
+    from proxytta_edge.adapters import open_source
+    from proxytta_edge.adapters.errors import KitError
+    from proxytta_edge.adapters.recording import RecordingWriter
 
     if args.frames is not None and args.frames < 1:
         raise KitError(f"--frames must be ≥ 1, got {args.frames}")

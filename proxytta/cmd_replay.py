@@ -43,13 +43,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from adapters.corruptions import parse_list
-    from adapters.errors import KitError
-    from edge_runtime.baselines import BASELINE_METHODS, BaselineBackend
-    from edge_runtime.bundle import load_bundle
-    from edge_runtime.presets import load_presets
-    from edge_runtime.replay import format_robustness, format_table, replay, robustness
-    from edge_runtime.report import write_report
+    from proxytta_edge.adapters.corruptions import parse_list
+    from proxytta_edge.adapters.errors import KitError
+    from proxytta_edge.edge_runtime.baselines import BASELINE_METHODS, BaselineBackend
+    from proxytta_edge.edge_runtime.bundle import load_bundle
+    from proxytta_edge.edge_runtime.presets import load_presets
+    from proxytta_edge.edge_runtime.replay import format_robustness, format_table, replay, robustness
+    from proxytta_edge.edge_runtime.report import write_report
 
     from .defaults import engine_factory, resolve_methods, set_threads, torch_factory
 

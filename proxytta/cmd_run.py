@@ -10,15 +10,15 @@ from .defaults import DEFAULT_BUNDLE
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from edge_runtime.run_options import add_arguments as add_options
+    from proxytta_edge.edge_runtime.run_options import add_arguments as add_options
 
     add_options(p, section="run")  # no defaults here: config values fill in what the command line leaves out
     add_options(p, section="method", group="method overrides (default: the bundle's presets)")
 
 
 def run(args: argparse.Namespace) -> int:
-    from edge_runtime.run_options import merge
-    from edge_runtime.service import Service
+    from proxytta_edge.edge_runtime.run_options import merge
+    from proxytta_edge.edge_runtime.service import Service
 
     from .config import load_config
 

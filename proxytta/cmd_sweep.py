@@ -44,8 +44,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def build_grid(args: argparse.Namespace):
-    from adapters.errors import KitError
-    from sweeps.grid import METHOD_PARAMS, SWEPT, Grid, load_grid_file, parse_list
+    from proxytta_edge.adapters.errors import KitError
+    from proxytta_edge.sweeps.grid import METHOD_PARAMS, SWEPT, Grid, load_grid_file, parse_list
 
     doc = load_grid_file(args.grid) if args.grid else {}
     data = [u.strip() for d in args.data for u in d.split(",") if u.strip()] if args.data else \
@@ -74,8 +74,8 @@ def build_grid(args: argparse.Namespace):
 
 def results_document(grid, out: Path, metric: str, outcome=None) -> tuple[dict, list, dict]:
     """(the `sweep --json` object, the collected entries, the best settings) of a sweep folder."""
-    from sweeps.aggregate import best_settings, by_stream_and_setting, collect
-    from sweeps.store import Store
+    from proxytta_edge.sweeps.aggregate import best_settings, by_stream_and_setting, collect
+    from proxytta_edge.sweeps.store import Store
 
     store = Store(out)
     doc = store.read_grid()
@@ -98,9 +98,9 @@ def results_document(grid, out: Path, metric: str, outcome=None) -> tuple[dict, 
 
 
 def run(args: argparse.Namespace) -> int:
-    from adapters.errors import KitError
-    from sweeps.report import write_report
-    from sweeps.runner import run_sweep
+    from proxytta_edge.adapters.errors import KitError
+    from proxytta_edge.sweeps.report import write_report
+    from proxytta_edge.sweeps.runner import run_sweep
 
     grid = build_grid(args)
     heatmap = None
@@ -110,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
             raise KitError(f"--heatmap takes two swept parameters, e.g. lr,w_proxy; got '{args.heatmap}'")
     presets = None
     if args.presets:
-        from edge_runtime.presets import load_presets
+        from proxytta_edge.edge_runtime.presets import load_presets
 
         presets = load_presets(args.presets)
     out = Path(args.out)
@@ -124,7 +124,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"{results['cells']['done']}/{results['cells']['total']} cells done ({outcome.computed} computed now, "
           f"{outcome.cached} from the store), {len(results['failed'])} failed; {outcome.wall_s:.1f} s")
     for method, b in results["best"].items():
-        from sweeps.aggregate import setting_label
+        from proxytta_edge.sweeps.aggregate import setting_label
 
         print(f"best {method}: {setting_label(b['setting'])} → {args.metric} {b['value']:.2f}, "
               f"{b['latency_ms']:.1f} ms")

@@ -21,9 +21,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sweeps.aggregate import setting_label
-    from sweeps.store import Store
-    from sweeps.tune import choose, write_bundle, write_preset_file
+    from proxytta_edge.sweeps.aggregate import setting_label
+    from proxytta_edge.sweeps.store import Store
+    from proxytta_edge.sweeps.tune import choose, write_bundle, write_preset_file
 
     streams = [s.strip() for s in args.streams.split(",") if s.strip()] if args.streams else None
     methods = [m.strip() for m in args.methods.split(",") if m.strip()] if args.methods else None

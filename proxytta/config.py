@@ -8,7 +8,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from adapters.errors import KitError
+from proxytta_edge.adapters.errors import KitError
 
 
 class ConfigError(KitError):
@@ -30,7 +30,7 @@ def _line_of(text: str, section: str, key: str | None) -> int:
 
 
 def load_config(path: str | Path) -> dict[str, dict[str, Any]]:
-    from edge_runtime.run_options import BY_SECTION
+    from proxytta_edge.edge_runtime.run_options import BY_SECTION
 
     path = Path(path)
     if not path.is_file():

@@ -15,20 +15,20 @@ SAMPLE_STREAM = "synthetic:indoor?shift=fog&strength=0.6&frames=30&seed=2024"
 def add_engine_arguments(p: argparse.ArgumentParser, with_defaults: bool = True) -> None:
     """The engine options replay and bench share with run, from run's declaration (edge_runtime.run_options).
     `with_defaults=False` leaves unset options as None, so a config file can fill them in."""
-    from edge_runtime.run_options import ENGINE_OPTIONS, add_arguments
+    from proxytta_edge.edge_runtime.run_options import ENGINE_OPTIONS, add_arguments
 
     add_arguments(p, ENGINE_OPTIONS, section="run", defaults=with_defaults)
 
 
 def add_method_arguments(p: argparse.ArgumentParser) -> None:
-    from edge_runtime.run_options import add_arguments
+    from proxytta_edge.edge_runtime.run_options import add_arguments
 
     add_arguments(p, section="method", group="method overrides (default: the bundle's presets)")
 
 
 def check_engine_arguments(args: argparse.Namespace) -> None:
     """Range-check the engine and method flags (a one-line error naming the flag, e.g. --threads 0)."""
-    from edge_runtime.run_options import ENGINE_OPTIONS, check
+    from proxytta_edge.edge_runtime.run_options import ENGINE_OPTIONS, check
 
     for name in ENGINE_OPTIONS:
         if getattr(args, name, None) is not None:
@@ -51,7 +51,7 @@ def set_threads(threads: int | None) -> None:
 def resolve_methods(bundle: Any, names: str, args: argparse.Namespace, presets: Any = None) -> list:
     """The named methods with the command line's overrides; `presets`: a preset file's path or its loaded
     {name: MethodSpec} table, over the bundle's presets."""
-    from edge_runtime.run_options import resolve_method
+    from proxytta_edge.edge_runtime.run_options import resolve_method
 
     check_engine_arguments(args)
     overrides = {k: getattr(args, k, None) for k in METHOD_OVERRIDES}
@@ -60,7 +60,7 @@ def resolve_methods(bundle: Any, names: str, args: argparse.Namespace, presets: 
 
 
 def engine_factory(bundle: Any, args: argparse.Namespace):
-    from edge_runtime.engine import Engine
+    from proxytta_edge.edge_runtime.engine import Engine
 
     check_engine_arguments(args)
     providers = args.providers.split(",") if args.providers else None
@@ -75,9 +75,9 @@ def engine_factory(bundle: Any, args: argparse.Namespace):
 def torch_factory(model_dir: str | Path, args: argparse.Namespace, bundle: Any = None):
     """The torch reference for `replay --backend torch`; refuses a model that is not the one `bundle` was
     exported from (other arch or weights, export/archs.check_matches_bundle)."""
-    from export.archs import check_matches_bundle
-    from export.model import load_model
-    from export.torch_backend import TorchBackend
+    from proxytta_edge.export.archs import check_matches_bundle
+    from proxytta_edge.export.model import load_model
+    from proxytta_edge.export.torch_backend import TorchBackend
 
     model, heads = load_model(model_dir, getattr(args, "arch", None))
     if bundle is not None:

@@ -39,7 +39,7 @@ def panel_embeddings(panel: dict[str, Any], bundle: Any, model_dir: str | Path,
         return {"skipped": "no method changed the adaptation layer on this stream"}
     import torch
 
-    from export.model import load_model, to_tensors
+    from proxytta_edge.export.model import load_model, to_tensors
 
     try:
         model, heads = load_model(model_dir)

@@ -7,8 +7,8 @@ from typing import Any
 
 import numpy as np
 
-from edge_runtime.metrics import METRICS
-from edge_runtime.replay import summarise
+from proxytta_edge.edge_runtime.metrics import METRICS
+from proxytta_edge.edge_runtime.replay import summarise
 
 from .store import Store
 
@@ -88,7 +88,7 @@ def best_settings(entries: list[dict[str, Any]], metric: str = "mae_mm",
     """Per method, its setting with the lowest mean metric among those complete on every chosen stream (all of
     the paper's metrics are errors: lower is better). Ties keep the grid's first."""
     if metric not in METRICS:
-        from adapters.errors import KitError
+        from proxytta_edge.adapters.errors import KitError
 
         raise KitError(f"metric '{metric}' unknown (choose {', '.join(METRICS)})")
     best = {}

@@ -46,10 +46,10 @@ def _cached_folder(bhash: str, ref: list[Any]) -> Path:
 
 def run_cell(cell: dict[str, Any], bundle_src: dict[str, Any], threads: int) -> dict[str, Any]:
     """The rows (one per frame) and guard counters of one cell, plus where and how long it ran."""
-    from edge_runtime.bundle import load_bundle
-    from edge_runtime.methods import MethodSpec
-    from edge_runtime.replay import replay
-    from proxytta.defaults import engine_factory, set_threads
+    from proxytta_edge.edge_runtime.bundle import load_bundle
+    from proxytta_edge.edge_runtime.methods import MethodSpec
+    from proxytta_edge.edge_runtime.replay import replay
+    from proxytta_edge.defaults import engine_factory, set_threads
 
     t0 = time.perf_counter()
     bhash = bundle_src["hash"]

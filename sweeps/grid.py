@@ -17,8 +17,8 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import quote
 
-from adapters.errors import KitError
-from edge_runtime.methods import NOTHING, MethodSpec
+from proxytta_edge.adapters.errors import KitError
+from proxytta_edge.edge_runtime.methods import NOTHING, MethodSpec
 
 METHOD_PARAMS: dict[str, type] = {"lr": float, "inner_iter": int, "w_z": float, "w_sm": float, "w_proxy": float}
 MODES = ("adapt-then-predict", "low-latency")
@@ -137,7 +137,7 @@ def check_values(values: dict[str, list[Any]]) -> None:
 
 def parse_corruption(text: str) -> str | None:
     """'none' → None; 'NAME:SEVERITY' → its canonical spelling (adapters.corruptions); anything else is refused."""
-    from adapters.corruptions import Corruption
+    from proxytta_edge.adapters.corruptions import Corruption
 
     if text in ("none", ""):
         return None
@@ -203,7 +203,7 @@ def bundle_hash(manifest: dict[str, Any]) -> str:
 def expand(grid: Grid, table: dict[str, MethodSpec], bhash: str) -> tuple[list[Cell], list[dict[str, Any]]]:
     """The grid's distinct cells, and per (stream, setting, method) which cells answer it:
     [{"stream", "data", "setting", "method", "keys": [key per trial]}]."""
-    from edge_runtime.methods import get_method
+    from proxytta_edge.edge_runtime.methods import get_method
 
     check_values(grid.values)
     bases = {name: get_method(name, table=table) for name in grid.methods}

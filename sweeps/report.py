@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from adapters.atomic import atomic_path, atomic_write_text
+from proxytta_edge.adapters.atomic import atomic_path, atomic_write_text
 
 from .aggregate import method_settings, setting_label
 

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from adapters.errors import KitError
+from proxytta_edge.adapters.errors import KitError
 
 from .cell import bundle_files, run_cell
 from .grid import Cell, Grid, bundle_hash, expand
@@ -34,7 +34,7 @@ class Outcome:
 
 def base_methods(bundle: Any, names: list[str], presets: dict[str, Any] | None = None) -> dict[str, Any]:
     """The methods as `replay` resolves them (the bundle's presets, a preset file over them), no overrides."""
-    from proxytta.defaults import resolve_methods
+    from proxytta_edge.defaults import resolve_methods
 
     ns = argparse.Namespace(lr=None, inner_iter=None, w_z=None, w_sm=None, w_proxy=None)
     specs = resolve_methods(bundle, ",".join(names), ns, presets=presets)
@@ -77,7 +77,7 @@ def run_sweep(grid: Grid, out: str | Path, *, address: str | None = None, num_cp
               presets: dict[str, Any] | None = None, ship_bundle: bool | None = None, progress: bool = True,
               log: Callable[[str], None] | None = None) -> Outcome:
     """Compute every cell of `grid` that `out` does not hold yet; returns what was done."""
-    from edge_runtime.bundle import load_bundle
+    from proxytta_edge.edge_runtime.bundle import load_bundle
 
     log = log or (lambda s: print(s, file=sys.stderr))
     t_start = time.perf_counter()

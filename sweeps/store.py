@@ -11,8 +11,8 @@ import json
 from pathlib import Path
 from typing import Any
 
-from adapters.atomic import atomic_write_text
-from adapters.errors import KitError
+from proxytta_edge.adapters.atomic import atomic_write_text
+from proxytta_edge.adapters.errors import KitError
 
 GRID_FILE = "sweep.json"
 

@@ -11,9 +11,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from adapters.atomic import atomic_write_text
-from adapters.errors import KitError
-from edge_runtime.presets import presets_document, spec_from_dict
+from proxytta_edge.adapters.atomic import atomic_write_text
+from proxytta_edge.adapters.errors import KitError
+from proxytta_edge.edge_runtime.presets import presets_document, spec_from_dict
 
 from .aggregate import best_settings, collect
 from .store import Store
@@ -61,7 +61,7 @@ def write_bundle(source: str | Path, out: str | Path, presets: dict[str, Any], r
                  expect_hash: str | None = None) -> Path:
     """A new bundle folder: `source` copied, manifest presets replaced, `presets_chosen` recorded, hashes
     recomputed from the copied files. Staged in a sibling folder and renamed, so `out` is whole or absent."""
-    from edge_runtime.bundle import MANIFEST, load_bundle, sha256_file
+    from proxytta_edge.edge_runtime.bundle import MANIFEST, load_bundle, sha256_file
 
     from .grid import bundle_hash
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-from edge_runtime.layer import make_adaptation_layer
-from export.model import ContractNet, Encoded, ModelConfig, conv_bn, up_bn
+from proxytta_edge.edge_runtime.layer import make_adaptation_layer
+from proxytta_edge.export.model import ContractNet, Encoded, ModelConfig, conv_bn, up_bn
 
 
 class TinyNet(ContractNet):

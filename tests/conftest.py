@@ -9,8 +9,8 @@ REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
 
 def tiny_model(width: int = 8, seed: int = 0):
     """A small random EdgeDC with non-trivial BN running statistics, and its proxy heads."""
-    from export.model import EdgeDC, ModelConfig
-    from export.proxy import ProxyHeads
+    from proxytta_edge.export.model import EdgeDC, ModelConfig
+    from proxytta_edge.export.proxy import ProxyHeads
 
     torch.manual_seed(seed)
     model = EdgeDC(ModelConfig(width=width, proxy_hidden=32, proxy_out=32))
@@ -59,14 +59,14 @@ TINY_STREAM = "synthetic:indoor?frames=6&size=48x64&sparse=uniform:0.02&seed=5"
 @pytest.fixture(scope="session")
 def tiny_bundle(tmp_path_factory):
     """The tiny model exported once per test session, both variants (about half a minute)."""
-    from export.bundle_writer import export_bundle
+    from proxytta_edge.export.bundle_writer import export_bundle
 
     model, heads = tiny_model()
     out = tmp_path_factory.mktemp("bundle") / "tiny"
     export_bundle(model, heads, *TINY_SIZE, out, parity_uri=TINY_STREAM, progress=False)
     # the very weights the bundle was exported from, beside it (`--model` of the torch backend): a model rebuilt later
     # can differ in the last bit of its BN statistics when another test changed torch's thread count
-    from export.model import save_model
+    from proxytta_edge.export.model import save_model
 
     save_model(model, heads, out.parent / "model")
     return out
@@ -75,7 +75,7 @@ def tiny_bundle(tmp_path_factory):
 @pytest.fixture(scope="module")
 def bundle(tiny_bundle):
     """The tiny bundle, loaded (engine tests)."""
-    from edge_runtime.bundle import load_bundle
+    from proxytta_edge.edge_runtime.bundle import load_bundle
 
     return load_bundle(tiny_bundle)
 
@@ -83,7 +83,7 @@ def bundle(tiny_bundle):
 @pytest.fixture(scope="module")
 def frames():
     """The frames of TINY_STREAM, read once per module."""
-    from adapters import open_source
+    from proxytta_edge.adapters import open_source
 
     src = open_source(TINY_STREAM)
     return [src[i] for i in range(len(src))]

@@ -3,9 +3,9 @@ import pytest
 import torch
 import torch.nn as nn
 
-from edge_runtime.methods import DUA, MethodSpec, method_table, methods_from_manifest
-from export.reference import make_adaptation
-from export.stream_bn import StreamBatchNorm
+from proxytta_edge.edge_runtime.methods import DUA, MethodSpec, method_table, methods_from_manifest
+from proxytta_edge.export.reference import make_adaptation
+from proxytta_edge.export.stream_bn import StreamBatchNorm
 from tests.conftest import random_inputs
 
 

@@ -12,9 +12,9 @@ import numpy as np
 import onnx
 import pytest
 
-from edge_runtime.bundle import SCHEMA, BundleError, load_bundle, sha256_file
-from export.bundle_writer import export_bundle
-from proxytta.cli import main
+from proxytta_edge.edge_runtime.bundle import SCHEMA, BundleError, load_bundle, sha256_file
+from proxytta_edge.export.bundle_writer import export_bundle
+from proxytta_edge.cli import main
 from tests.conftest import tiny_model
 
 H, W = 48, 64
@@ -106,8 +106,8 @@ def test_cli_refuses_a_damaged_bundle_in_one_line(copy_of: Path, capsys):
 
 
 def test_device_side_imports_no_exporter():
-    code = ("import edge_runtime.bundle, edge_runtime.verify, edge_runtime.cmd_verify, edge_runtime.cmd_info, sys; "
-            "bad = [m for m in sys.modules if m == 'export' or m.startswith(('export.', 'onnxscript', 'torch.onnx'))]; "
+    code = ("import proxytta_edge.edge_runtime.bundle, proxytta_edge.edge_runtime.verify, proxytta_edge.edge_runtime.cmd_verify, proxytta_edge.edge_runtime.cmd_info, sys; "
+            "bad = [m for m in sys.modules if m == 'proxytta_edge.export' or m.startswith(('proxytta_edge.export.', 'onnxscript', 'torch.onnx'))]; "
             "print(','.join(bad) or 'clean')")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, check=True)
     assert out.stdout.strip() == "clean"
@@ -115,7 +115,7 @@ def test_device_side_imports_no_exporter():
 
 def test_verify_without_torch_imports(bundle_dir: Path):
     """verify on a bundle runs without importing torch at all (a device may lack it)."""
-    code = (f"from edge_runtime.verify import verify; import sys; c = verify({str(bundle_dir)!r}, directions=2); "
+    code = (f"from proxytta_edge.edge_runtime.verify import verify; import sys; c = verify({str(bundle_dir)!r}, directions=2); "
             "assert all(x.ok for x in c), [x.name for x in c if not x.ok]; print('torch' in sys.modules, len(c))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO)
     assert out.returncode == 0, out.stderr[-2000:]

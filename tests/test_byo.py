@@ -5,8 +5,8 @@ import json
 
 import torch
 
-from export.model import load_model, save_model
-from proxytta.cli import main
+from proxytta_edge.export.model import load_model, save_model
+from proxytta_edge.cli import main
 from tests.conftest import TINY_STREAM
 
 ARCH = "tests.byo_net:TinyNet"

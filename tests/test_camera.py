@@ -7,10 +7,10 @@ import cv2
 import numpy as np
 import pytest
 
-from adapters.camera import default_K, load_camera_matrix
-from adapters.frame import scale_intrinsics
-from adapters.serial_sensors import encode_ld06
-from adapters.source import SourceError, open_source
+from proxytta_edge.adapters.camera import default_K, load_camera_matrix
+from proxytta_edge.adapters.frame import scale_intrinsics
+from proxytta_edge.adapters.serial_sensors import encode_ld06
+from proxytta_edge.adapters.source import SourceError, open_source
 
 H, W, FPS, N = 48, 64, 10.0, 6
 COLOURS_BGR = [(255, 0, 0), (0, 255, 0), (0, 0, 255), (255, 255, 0), (0, 255, 255), (255, 0, 255)]

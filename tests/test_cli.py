@@ -4,13 +4,13 @@ import sys
 
 import pytest
 
-from proxytta.cli import COMMANDS, main
+from proxytta_edge.cli import COMMANDS, main
 
 NAMES = [name for name, _, _ in COMMANDS]
 
 
 def test_help_lists_every_subcommand():
-    out = subprocess.run([sys.executable, "-m", "proxytta.cli", "--help"], capture_output=True, text=True, check=True)
+    out = subprocess.run([sys.executable, "-m", "proxytta_edge.cli", "--help"], capture_output=True, text=True, check=True)
     for name in NAMES:
         assert f"    {name}" in out.stdout
     assert set(NAMES) == {"data", "train", "sensitivity", "export", "verify", "info", "replay", "run", "record", "bench",
@@ -26,7 +26,7 @@ def test_each_subcommand_has_help(name, capsys):
 
 
 def test_help_does_not_import_torch_or_onnx():
-    code = "import sys; from proxytta.cli import build_parser; build_parser(); print(sorted(m for m in ('torch', 'onnx', 'cv2', 'onnxruntime') if m in sys.modules))"
+    code = "import sys; from proxytta_edge.cli import build_parser; build_parser(); print(sorted(m for m in ('torch', 'onnx', 'cv2', 'onnxruntime') if m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
 
@@ -44,7 +44,7 @@ def test_the_runtime_path_imports_none_of_the_extras_it_does_not_need(tiny_bundl
     even the harris sampler's scikit-learn/scipy."""
     code = f"""
 import json, sys
-from proxytta.cli import main
+from proxytta_edge.cli import main
 rc = main(["run", "--bundle", {str(tiny_bundle)!r}, "--source",
            "synthetic:indoor?frames=3&size=48x64&sparse=uniform:0.02", "--state", {str(tmp_path / 's.st')!r},
            "--record", {str(tmp_path / 'rec')!r}])
@@ -54,10 +54,11 @@ print(json.dumps([rc, sorted(sys.modules)]))
     rc, modules = __import__("json").loads(out.stdout.strip().splitlines()[-1])
     assert rc == 0
     top = {m.split(".")[0] for m in modules}
-    assert {"onnxruntime", "torch", "cv2", "safetensors", "edge_runtime"} <= top  # it did run the engine
+    kit = {m.split(".")[1] for m in modules if m.startswith("proxytta_edge.")}
+    assert {"onnxruntime", "torch", "cv2", "safetensors"} <= top and "edge_runtime" in kit  # it ran the engine
     extras = {"onnx", "onnxscript", "onnxconverter_common", "matplotlib", "ray", "depthai", "serial", "sklearn",
-              "scipy", "sweeps"}
-    assert top & extras == set()
+              "scipy"}
+    assert top & extras == set() and "sweeps" not in kit
     # of the kit's torch side, only the modules that declare the subcommands' flags (no model, no exporter)
-    cli_modules = {"export"} | {module for _, module, _ in COMMANDS}
-    assert [m for m in modules if m.split(".")[0] == "export" and m not in cli_modules] == []
+    cli_modules = {"proxytta_edge.export"} | {module for _, module, _ in COMMANDS}
+    assert [m for m in modules if m.startswith("proxytta_edge.export") and m not in cli_modules] == []

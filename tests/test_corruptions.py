@@ -3,10 +3,10 @@ on every read, the sparse input stays the clean frame's unless `corrupt_sparse=1
 import numpy as np
 import pytest
 
-from adapters import open_source
-from adapters.corruptions import CORRUPTIONS, Corruption, parse_list
-from adapters.errors import KitError
-from adapters.sparse import make_sampler
+from proxytta_edge.adapters import open_source
+from proxytta_edge.adapters.corruptions import CORRUPTIONS, Corruption, parse_list
+from proxytta_edge.adapters.errors import KitError
+from proxytta_edge.adapters.sparse import make_sampler
 
 
 def _tum(real_data, query=""):

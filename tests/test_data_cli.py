@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from proxytta.cli import main
+from proxytta_edge.cli import main
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
 FAST = "sparse=uniform:0.005"
@@ -114,8 +114,8 @@ def test_errors_are_one_line(real, tmp_path, capfd):
 
 
 def test_info_on_a_recording(tmp_path, capsys):
-    from adapters import Frame
-    from adapters.recording import RecordingWriter
+    from proxytta_edge.adapters import Frame
+    from proxytta_edge.adapters.recording import RecordingWriter
 
     rng = np.random.default_rng(0)
     with RecordingWriter(tmp_path, sensor_meta={"camera": "x"}) as w:

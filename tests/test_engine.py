@@ -3,11 +3,11 @@ import numpy as np
 import pytest
 import torch
 
-from edge_runtime.engine import Engine
-from edge_runtime.guard import GuardConfig
-from edge_runtime.methods import DUA, methods_from_manifest
-from edge_runtime.monitor import MonitorConfig
-from export.torch_backend import TorchBackend
+from proxytta_edge.edge_runtime.engine import Engine
+from proxytta_edge.edge_runtime.guard import GuardConfig
+from proxytta_edge.edge_runtime.methods import DUA, methods_from_manifest
+from proxytta_edge.edge_runtime.monitor import MonitorConfig
+from proxytta_edge.export.torch_backend import TorchBackend
 from tests.conftest import TINY_STREAM, tiny_model
 
 
@@ -172,7 +172,7 @@ def test_budget_skips_adaptation_to_hold_the_deadline(bundle, frames):
 
 
 def test_torch_only_method_is_refused_on_the_engine(bundle):
-    from adapters.errors import KitError
+    from proxytta_edge.adapters.errors import KitError
 
     with pytest.raises(KitError, match="torch backend"):
         Engine(bundle, methods_from_manifest(bundle.presets)["cotta"])

@@ -14,13 +14,13 @@ import pytest
 import torch
 from onnx import helper, numpy_helper
 
-from adapters import open_source
-from edge_runtime.bundle import ENCODE_OUTPUTS, load_bundle, rgb_to_input, sha256_file
-from edge_runtime.methods import get_method
-from edge_runtime.verify import verify
-from export.model import to_tensors
-from export.reference import Adaptation
-from proxytta.cli import main
+from proxytta_edge.adapters import open_source
+from proxytta_edge.edge_runtime.bundle import ENCODE_OUTPUTS, load_bundle, rgb_to_input, sha256_file
+from proxytta_edge.edge_runtime.methods import get_method
+from proxytta_edge.edge_runtime.verify import verify
+from proxytta_edge.export.model import to_tensors
+from proxytta_edge.export.reference import Adaptation
+from proxytta_edge.cli import main
 from tests.conftest import TINY_SIZE, TINY_STREAM, tiny_model
 
 H, W = TINY_SIZE

@@ -4,8 +4,8 @@ import math
 import numpy as np
 import torch
 
-from adapters.sparse import remove_outliers
-from export.losses import combine, edge_weights, loss_proxy, loss_smooth, loss_z, sparse_validity, supervised_loss
+from proxytta_edge.adapters.sparse import remove_outliers
+from proxytta_edge.export.losses import combine, edge_weights, loss_proxy, loss_smooth, loss_z, sparse_validity, supervised_loss
 
 
 def test_loss_z_hand_computed():

@@ -1,7 +1,7 @@
 """The model interface: split points compose to the whole network; parameter budget; profiles."""
 import torch
 
-from export.model import EdgeDC, ModelConfig, count_parameters, load_model, save_model
+from proxytta_edge.export.model import EdgeDC, ModelConfig, count_parameters, load_model, save_model
 from tests.conftest import random_inputs
 
 
@@ -86,7 +86,7 @@ def test_propagation_keeps_measurements_and_uses_only_the_adapted_feature():
 
 
 def test_msgchn_in_the_contract():
-    from export.archs import build_network
+    from proxytta_edge.export.archs import build_network
 
     model = build_network(ModelConfig(arch="msgchn", width=8, extra={"channels": 8})).eval()
     x, z = random_inputs()

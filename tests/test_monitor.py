@@ -3,10 +3,10 @@ import numpy as np
 import pytest
 import torch
 
-from edge_runtime.engine import Engine
-from edge_runtime.guard import GuardConfig
-from edge_runtime.methods import methods_from_manifest
-from edge_runtime.monitor import AccuracyMonitor, MonitorConfig
+from proxytta_edge.edge_runtime.engine import Engine
+from proxytta_edge.edge_runtime.guard import GuardConfig
+from proxytta_edge.edge_runtime.methods import methods_from_manifest
+from proxytta_edge.edge_runtime.monitor import AccuracyMonitor, MonitorConfig
 from tests.conftest import TINY_STREAM
 
 

@@ -8,9 +8,9 @@ import pytest
 
 dai = pytest.importorskip("depthai")
 
-from adapters.oak import frame_from_group, frame_from_messages  # noqa: E402
-from adapters.source import SourceError, open_source  # noqa: E402
-from adapters.sparse import make_sampler  # noqa: E402
+from proxytta_edge.adapters.oak import frame_from_group, frame_from_messages  # noqa: E402
+from proxytta_edge.adapters.source import SourceError, open_source  # noqa: E402
+from proxytta_edge.adapters.sparse import make_sampler  # noqa: E402
 
 H, W = 36, 64  # 16:9, like the 1920×1080 the calibration below is stored at
 

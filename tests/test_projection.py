@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from adapters.projection import load_extrinsics, project_points, project_scan, scan_points
-from adapters.source import SourceError
+from proxytta_edge.adapters.projection import load_extrinsics, project_points, project_scan, scan_points
+from proxytta_edge.adapters.source import SourceError
 
 # The docstring's example: lidar 10 cm below the camera, scan plane level, 0° straight ahead.
 T_BELOW = [[0, 1, 0, 0], [0, 0, 1, 0.10], [1, 0, 0, 0], [0, 0, 0, 1]]

@@ -8,9 +8,9 @@ import cv2
 import numpy as np
 import pytest
 
-from adapters import SourceError, open_source
-from adapters.readers.kitti import project_scan, split_holdout
-from adapters.readers.tum import associate
+from proxytta_edge.adapters import SourceError, open_source
+from proxytta_edge.adapters.readers.kitti import project_scan, split_holdout
+from proxytta_edge.adapters.readers.tum import associate
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
 FAST = "sparse=uniform:0.005"  # a cheap sampler where the test is not about sparse sampling

@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from adapters import Frame, SourceError, open_source
-from adapters.recording import DEPTH_MAX_M, RecordingWriter
+from proxytta_edge.adapters import Frame, SourceError, open_source
+from proxytta_edge.adapters.recording import DEPTH_MAX_M, RecordingWriter
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
 STEP = 1 / 800  # 1.25 mm
@@ -115,8 +115,8 @@ def test_killed_writer_leaves_completed_frames(tmp_path):
     """A real crash: SIGKILL a process while it records, then read what it left."""
     code = f"""
 import numpy as np
-from adapters import Frame
-from adapters.recording import RecordingWriter
+from proxytta_edge.adapters import Frame
+from proxytta_edge.adapters.recording import RecordingWriter
 rng = np.random.default_rng(0)
 with RecordingWriter({str(tmp_path)!r}, sensor_meta={{}}) as w:
     i = 0

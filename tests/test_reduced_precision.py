@@ -4,8 +4,8 @@ import json
 import onnx
 import pytest
 
-from edge_runtime.bundle import load_bundle
-from export.reduced_precision import full_resolution_nodes, refusal
+from proxytta_edge.edge_runtime.bundle import load_bundle
+from proxytta_edge.export.reduced_precision import full_resolution_nodes, refusal
 from tests.conftest import TINY_SIZE, TINY_STREAM
 
 
@@ -36,7 +36,7 @@ def test_full_resolution_nodes_are_the_head(tiny_bundle):
 def test_export_refuses_a_graph_over_the_threshold(tiny_model_dir, tmp_path, capsys):
     """A threshold no reduced-precision graph can meet (-100 %: it would have to halve the error): export prints
     the figures and the refusal, exits 1, and the bundle holds neither graph, only their figures."""
-    from proxytta.cli import main
+    from proxytta_edge.cli import main
 
     out = tmp_path / "b"
     h, w = TINY_SIZE
@@ -56,7 +56,7 @@ def test_export_refuses_a_graph_over_the_threshold(tiny_model_dir, tmp_path, cap
 
 @pytest.fixture(scope="module")
 def tiny_model_dir(tmp_path_factory):
-    from export.model import save_model
+    from proxytta_edge.export.model import save_model
     from tests.conftest import tiny_model
 
     out = tmp_path_factory.mktemp("model")

@@ -3,8 +3,8 @@ import pytest
 import torch
 import torch.nn as nn
 
-from edge_runtime.methods import method_table
-from export.reference import make_adaptation
+from proxytta_edge.edge_runtime.methods import method_table
+from proxytta_edge.export.reference import make_adaptation
 from tests.conftest import random_inputs
 
 METHODS = method_table("indoor")
@@ -47,7 +47,7 @@ def test_none_changes_nothing_and_matches_the_model(tiny):
 
 
 def test_bn_modes_per_method(tiny):
-    from export.stream_bn import StreamBatchNorm
+    from proxytta_edge.export.stream_bn import StreamBatchNorm
 
     model, heads = tiny
     bn_all = lambda m: [b for b in m.modules() if isinstance(b, nn.BatchNorm2d)]  # noqa: E731
@@ -71,8 +71,8 @@ def test_bn_modes_per_method(tiny):
 
 
 def test_registry_dispatches_on_the_algorithm_not_the_name(tiny):
-    from adapters.errors import KitError
-    from export.reference import CoTTA
+    from proxytta_edge.adapters.errors import KitError
+    from proxytta_edge.export.reference import CoTTA
 
     model, heads = tiny
     renamed = METHODS["cotta"].with_overrides(name="my-teacher")
@@ -110,7 +110,7 @@ def test_reset_restores_source_weights_exactly(tiny):
 
 
 def test_proxy_heads_ema_update():
-    from export.proxy import ProxyHeads
+    from proxytta_edge.export.proxy import ProxyHeads
 
     h = ProxyHeads(4, 8, 8, tau=0.9)
     with torch.no_grad():

@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from edge_runtime.metrics import depth_metrics, mean_metrics
-from proxytta.cli import main
+from proxytta_edge.edge_runtime.metrics import depth_metrics, mean_metrics
+from proxytta_edge.cli import main
 from tests.conftest import TINY_STREAM
 
 
@@ -114,9 +114,9 @@ def test_replay_corruptions_report_mce_mrr_beside_the_fill_baselines(tiny_bundle
     sm = {(r["corruption"], r["frame"]): r["loss_sm"] for r in rows if r["method"] == "lz-lsm"}
     assert all(sm[("fog:3", f)] != sm[("clean", f)] for f in ("0", "1", "2"))
     # the baseline row is the fill itself, scored like the network
-    from adapters import open_source
-    from edge_runtime.baselines import nearest_fill
-    from edge_runtime.metrics import depth_metrics
+    from proxytta_edge.adapters import open_source
+    from proxytta_edge.edge_runtime.baselines import nearest_fill
+    from proxytta_edge.edge_runtime.metrics import depth_metrics
 
     frame = open_source(SHORT, size="48x64", trial=0)[1]
     row = next(r for r in rows if r["method"] == "nearest" and r["corruption"] == "clean" and r["frame"] == "1")
@@ -138,7 +138,7 @@ def test_replay_refuses_bad_corruption_options_in_one_line(tiny_bundle, capsys, 
 
 
 def test_robustness_by_hand():
-    from edge_runtime.replay import robustness
+    from proxytta_edge.edge_runtime.replay import robustness
 
     def mae(x):
         return {"mae_mm": {"mean": x, "std": 0.0}}
@@ -158,7 +158,7 @@ def test_robustness_by_hand():
 
 
 def test_monitor_faithfulness_by_hand():
-    from edge_runtime.replay import monitor_faithfulness
+    from proxytta_edge.edge_runtime.replay import monitor_faithfulness
 
     rows = []
     for f, (true, none, held, held_src) in enumerate([(40, 50, 42, 51), (60, 55, 61, 54), (50, 50, 52, 53), (70, 60, 69, 58)]):
@@ -188,7 +188,7 @@ def test_report_draws_the_proxy_embedding_figure_from_the_bundles_source_model(t
 
 
 def test_tsne_keeps_each_sets_points_apart_when_they_differ():
-    from edge_runtime.report import tsne_2d
+    from proxytta_edge.edge_runtime.report import tsne_2d
 
     g = np.random.default_rng(0)
     a = g.normal(size=(40, 8)) + np.eye(8)[0] * 6  # two well-separated directions
@@ -204,7 +204,7 @@ def test_tsne_keeps_each_sets_points_apart_when_they_differ():
 def test_monitor_figures_reach_frames_csv_and_the_report(tiny_bundle, tmp_path, capsys):
     import csv
 
-    from edge_runtime.monitor import AccuracyMonitor, MonitorConfig
+    from proxytta_edge.edge_runtime.monitor import AccuracyMonitor, MonitorConfig
 
     report = tmp_path / "report"
     _, res = _replay(capsys, "--bundle", str(tiny_bundle), "--data", TINY_STREAM.replace("frames=6", "frames=20"),

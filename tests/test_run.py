@@ -12,10 +12,10 @@ import cv2
 import numpy as np
 import pytest
 
-from adapters import open_source
-from adapters.serial_sensors import encode_ld06
-from proxytta.cli import main
-from proxytta.defaults import DEFAULT_BUNDLE
+from proxytta_edge.adapters import open_source
+from proxytta_edge.adapters.serial_sensors import encode_ld06
+from proxytta_edge.cli import main
+from proxytta_edge.defaults import DEFAULT_BUNDLE
 
 T_BELOW = [[0, 1, 0, 0], [0, 0, 1, 0.10], [1, 0, 0, 0], [0, 0, 0, 1]]  # lidar 10 cm below the camera, 0° ahead
 
@@ -132,7 +132,7 @@ def test_bad_config_is_refused_with_its_line_before_any_device(tmp_path, capsys,
 
 
 def test_example_config_is_valid():
-    from proxytta.config import load_config
+    from proxytta_edge.config import load_config
 
     cfg = load_config(DEFAULT_BUNDLE.parents[1] / "deploy" / "config.example.toml")
     assert cfg["run"]["method"] == "proxytta-fast"
@@ -152,13 +152,13 @@ def test_run_flags_out_of_range_are_one_line(capsys, argv, expect):
 
 
 def test_example_config_is_generated_from_the_declaration():
-    from edge_runtime.run_options import OPTIONS, render_config_example
+    from proxytta_edge.edge_runtime.run_options import OPTIONS, render_config_example
 
     text = (DEFAULT_BUNDLE.parents[1] / "deploy" / "config.example.toml").read_text()
-    assert text == render_config_example(), "regenerate: python -m edge_runtime.run_options > deploy/config.example.toml"
+    assert text == render_config_example(), "regenerate: python -m proxytta_edge.edge_runtime.run_options > deploy/config.example.toml"
     for opt in OPTIONS:  # every option is in the example and (when it has one) in `run --help`
         assert (f"{opt.name} = " in text) == opt.toml
-    helptext = subprocess.run([sys.executable, "-m", "proxytta.cli", "run", "--help"],
+    helptext = subprocess.run([sys.executable, "-m", "proxytta_edge.cli", "run", "--help"],
                                             capture_output=True, text=True, check=True).stdout
     assert all(o.flag in helptext for o in OPTIONS if o.cli)
 
@@ -183,7 +183,7 @@ def test_replay_of_a_live_source_and_zero_frames_are_one_line(tiny_bundle, capsy
 
 
 def test_bench_worker_unknown_method_is_one_line(tiny_bundle):
-    out = subprocess.run([sys.executable, "-m", "edge_runtime.bench", "--bundle", str(tiny_bundle),
+    out = subprocess.run([sys.executable, "-m", "proxytta_edge.edge_runtime.bench", "--bundle", str(tiny_bundle),
                                         "--method", "nope"], capture_output=True, text=True)
     err = out.stderr.strip().splitlines()
     assert out.returncode == 1 and len(err) == 1 and "unknown method 'nope'" in err[0]

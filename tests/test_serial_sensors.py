@@ -8,9 +8,9 @@ import serial
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from adapters.serial_sensors import (LD06_LENGTH, TFMINI_LENGTH, LD06Packet, LD06Parser, SerialRangeSource,
+from proxytta_edge.adapters.serial_sensors import (LD06_LENGTH, TFMINI_LENGTH, LD06Packet, LD06Parser, SerialRangeSource,
                                      TFminiPacket, TFminiParser, encode_ld06, encode_tfmini, ld_crc8)
-from adapters.source import SourceError, open_source
+from proxytta_edge.adapters.source import SourceError, open_source
 
 # The example packet printed in the LD06/LD19 development manual (CRC 0x50), and one captured from a unit as
 # posted publicly (CRC 0x1F): both must check out against our own table.

@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from edge_runtime.run_options import RunOptions
-from edge_runtime.service import Service, ServiceError
+from proxytta_edge.edge_runtime.run_options import RunOptions
+from proxytta_edge.edge_runtime.service import Service, ServiceError
 from tests.test_run import T_BELOW, lidar_turn, write_clip
 
 REPO = Path(__file__).resolve().parents[1]
@@ -48,7 +48,7 @@ def shm_video():
 
 def test_sigterm_while_the_source_blocks_exits_within_5_s_with_the_state_saved(tiny_bundle, shm_video, tmp_path):
     state = tmp_path / "state.safetensors"
-    cmd = [sys.executable, "-m", "proxytta.cli", "run", "--bundle", str(tiny_bundle), "--source",
+    cmd = [sys.executable, "-m", "proxytta_edge.cli", "run", "--bundle", str(tiny_bundle), "--source",
            f"cam:{shm_video}?fx=60&timeout=1", "--state", str(state), "--state-every", "100000",
            "--status-every-s", "0.01", "--method", "lz"]
     # stderr to a file, not a pipe: nobody reads it while the loop runs, and a full pipe would block the service
@@ -87,7 +87,7 @@ def test_sigterm_while_the_source_blocks_exits_within_5_s_with_the_state_saved(t
 def _ort_error_session(bundle_dir: Path):
     """A real onnxruntime session that fails on this bundle's frames: the encoder of the shipped 240×320
     bundle, fed 48×64 inputs, raises onnxruntime's own InvalidArgument (which derives from Exception only)."""
-    from edge_runtime.bundle import load_bundle
+    from proxytta_edge.edge_runtime.bundle import load_bundle
 
     big = load_bundle(REPO / "bundles" / "default")
     return big.session(big.manifest["variants"]["fast"]["graphs"]["encode"])
@@ -172,7 +172,7 @@ def test_garbage_and_truncated_lidar_packets_are_counted_without_a_crash(tiny_bu
 
 
 def test_resume_keeps_the_configured_lr_and_restores_moments_and_step(tiny_bundle, tmp_path):
-    from edge_runtime.statefile import load_state
+    from proxytta_edge.edge_runtime.statefile import load_state
 
     state = tmp_path / "state.safetensors"
     first, _ = quiet_service(options(tiny_bundle, source=STREAM.format(n=3), state=str(state), method="lz"))
@@ -209,13 +209,13 @@ def test_a_refused_state_file_is_moved_aside_never_overwritten(tiny_bundle, tmp_
 
 def test_kill_9_during_a_state_write_leaves_the_previous_state_intact(tmp_path):
     """SIGKILL a process that saves a large state again and again; the file always holds one complete save."""
-    from adapters.atomic import remove_stale_temps
-    from edge_runtime.statefile import load_state
+    from proxytta_edge.adapters.atomic import remove_stale_temps
+    from proxytta_edge.edge_runtime.statefile import load_state
 
     path = tmp_path / "state.safetensors"
     code = f"""
 import torch
-from edge_runtime.statefile import save_state
+from proxytta_edge.edge_runtime.statefile import save_state
 v = 0
 while True:
     save_state({str(path)!r}, {{"w": torch.full((4_000_000,), float(v))}}, {{"version": v}})
@@ -233,3 +233,25 @@ while True:
         assert float(tensors["w"][0]) == float(tensors["w"][-1]) == meta["version"]
         remove_stale_temps(path)
         assert not list(tmp_path.glob(".state.safetensors.*.tmp"))
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_a_second_signal_exits_at_once(sig):
+    """The first signal asks the service to stop (and save); a second one, while that stop is still under way (a
+    slow state write, a hung device), ends the process at once with 128 + the signal, saying why."""
+    code = ("import os, signal, time\n"
+            "from proxytta_edge.edge_runtime.run_options import RunOptions\n"
+            "from proxytta_edge.edge_runtime.service import Service\n"
+            "s = Service(RunOptions.defaults(), out=print, err=print)\n"
+            "with s.handle_signals():\n"
+            f"    os.kill(os.getpid(), {int(sig)})\n"
+            "    print('first:', s.stop_reason, s.stop_event.is_set(), flush=True)\n"
+            f"    os.kill(os.getpid(), {int(sig)})\n"
+            "    time.sleep(20)\n"
+            "    print('still running', flush=True)\n")
+    t0 = time.monotonic()
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=60)
+    assert proc.returncode == 128 + int(sig), proc.stderr
+    assert time.monotonic() - t0 < 15 and "still running" not in proc.stdout
+    assert f"first: {sig.name} received True" in proc.stdout
+    assert f"second {sig.name}: exiting at once" in proc.stderr

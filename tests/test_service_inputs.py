@@ -9,8 +9,8 @@ import threading
 
 import pytest
 
-from adapters.atomic import atomic_write_bytes, remove_stale_temps
-from adapters.source import SourceError, SourceURI, is_live_uri, open_source
+from proxytta_edge.adapters.atomic import atomic_write_bytes, remove_stale_temps
+from proxytta_edge.adapters.source import SourceError, SourceURI, is_live_uri, open_source
 
 
 def test_unknown_synthetic_query_key_is_refused_with_the_known_ones():
@@ -78,7 +78,7 @@ def test_stale_temporary_files_of_a_dead_writer_are_removed(tmp_path):
 
 
 def test_run_flags_and_toml_schema_come_from_one_declaration():
-    from edge_runtime.run_options import BY_SECTION, OPTIONS, add_arguments, merge
+    from proxytta_edge.edge_runtime.run_options import BY_SECTION, OPTIONS, add_arguments, merge
 
     p = argparse.ArgumentParser()
     add_arguments(p, section="run")
@@ -88,7 +88,7 @@ def test_run_flags_and_toml_schema_come_from_one_declaration():
     assert (opts.state_every, opts.threads, opts.source) == (7, 2, "synthetic:indoor")  # CLI over config
     assert opts.overrides == {"lr": 0.001} and opts.guard_config().window == 9
     assert opts.max_failures == 10 and opts.presets is None  # built-in defaults
-    from edge_runtime.guard import GuardConfig
+    from proxytta_edge.edge_runtime.guard import GuardConfig
     import dataclasses
 
     assert set(BY_SECTION["guard"]) == {f.name for f in dataclasses.fields(GuardConfig)}

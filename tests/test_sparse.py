@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from adapters.sparse import density, make_sampler, remove_outliers
+from proxytta_edge.adapters.sparse import density, make_sampler, remove_outliers
 
 
 def _scene(h: int = 120, w: int = 160, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:

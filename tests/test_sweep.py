@@ -11,10 +11,10 @@ from pathlib import Path
 
 import pytest
 
-from edge_runtime.metrics import METRICS
-from proxytta.cli import main
-from sweeps.runner import connect
-from sweeps.grid import Grid, GridError, applies, expand, load_grid_file, with_corruption
+from proxytta_edge.edge_runtime.metrics import METRICS
+from proxytta_edge.cli import main
+from proxytta_edge.sweeps.runner import connect
+from proxytta_edge.sweeps.grid import Grid, GridError, applies, expand, load_grid_file, with_corruption
 from tests.conftest import TINY_STREAM
 
 REPO = Path(__file__).resolve().parents[1]
@@ -74,7 +74,7 @@ def test_a_killed_sweep_resumes_computing_only_the_missing_cells(tiny_bundle, ra
     args = ["--bundle", str(tiny_bundle), "--out", str(out), "--data", TINY_STREAM, "--methods",
             "lz-lsm,proxytta-fast", "--w-sm", "0.4,0.8", "--trials", "2", "--quiet"]
     # a second driver on the same Ray instance (its bundle goes through the object store), killed mid-way
-    proc = subprocess.Popen([sys.executable, "-m", "proxytta.cli", "sweep", *args, "--address", ray_local],
+    proc = subprocess.Popen([sys.executable, "-m", "proxytta_edge.cli", "sweep", *args, "--address", ray_local],
                             cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     cells = out / "cells"
     deadline = time.monotonic() + 120
@@ -117,8 +117,8 @@ def test_corruptions_are_url_encoded_query_additions():
 
 
 def test_swept_weights_reach_only_the_methods_that_use_them(tiny_bundle):
-    from edge_runtime.bundle import load_bundle
-    from sweeps.runner import base_methods
+    from proxytta_edge.edge_runtime.bundle import load_bundle
+    from proxytta_edge.sweeps.runner import base_methods
 
     bundle = load_bundle(tiny_bundle)
     table = base_methods(bundle, ["none", "lz", "lz-lsm", "proxytta-fast"])
@@ -137,7 +137,7 @@ def test_swept_weights_reach_only_the_methods_that_use_them(tiny_bundle):
 
 
 def test_grid_file_and_its_errors(tiny_bundle, tmp_path, capsys):
-    from proxytta.cmd_sweep import add_arguments, build_grid
+    from proxytta_edge.cmd_sweep import add_arguments, build_grid
     import argparse
 
     good = tmp_path / "grid.toml"

@@ -6,10 +6,10 @@ import time
 import numpy as np
 import pytest
 
-from adapters.frame import Frame, scale_intrinsics
-from adapters.source import SourceError, open_source
-from adapters.sparse import density
-from adapters.synthetic import SCENE_LEN, SHIFTS, make_scene, render_frame
+from proxytta_edge.adapters.frame import Frame, scale_intrinsics
+from proxytta_edge.adapters.source import SourceError, open_source
+from proxytta_edge.adapters.sparse import density
+from proxytta_edge.adapters.synthetic import SCENE_LEN, SHIFTS, make_scene, render_frame
 
 H, W = 60, 80
 

@@ -1,8 +1,8 @@
 """Source-domain stages: a short run lowers the loss, writes safetensors + JSON, and resumes."""
 import json
 
-from export.model import load_model
-from export.train import get_preset, train
+from proxytta_edge.export.model import load_model
+from proxytta_edge.export.train import get_preset, train
 
 
 def test_tiny_training_run_lowers_loss_and_resumes(tmp_path):

@@ -5,10 +5,10 @@ import json
 
 import pytest
 
-from edge_runtime.bundle import load_bundle
-from edge_runtime.presets import PresetError, load_presets
-from proxytta.cli import main
-from sweeps.runner import connect
+from proxytta_edge.edge_runtime.bundle import load_bundle
+from proxytta_edge.edge_runtime.presets import PresetError, load_presets
+from proxytta_edge.cli import main
+from proxytta_edge.sweeps.runner import connect
 from tests.conftest import TINY_STREAM
 
 OTHER = TINY_STREAM.replace("seed=5", "seed=6")

@@ -19,7 +19,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from profile_graph import _frame, graph_feeds  # noqa: E402
 
-from edge_runtime.bundle import load_bundle  # noqa: E402
+from proxytta_edge.edge_runtime.bundle import load_bundle  # noqa: E402
 
 
 def session(path: str, threads: int, opt_level: str = "ORT_ENABLE_ALL"):

@@ -22,14 +22,14 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from edge_runtime.bundle import FEATURES, LOSS_CONSTANTS, _OPT_LEVELS, load_bundle, rgb_to_input, sparse_to_input  # noqa: E402
+from proxytta_edge.edge_runtime.bundle import FEATURES, LOSS_CONSTANTS, _OPT_LEVELS, load_bundle, rgb_to_input, sparse_to_input  # noqa: E402
 
 
 def graph_feeds(bundle, variant: str, role: str, rgb: np.ndarray, sparse: np.ndarray) -> dict[str, np.ndarray]:
     """The inputs `role` gets in the engine on this frame, with the source adaptation layer and BN affine."""
     import torch
 
-    from edge_runtime.layer import make_adaptation_layer
+    from proxytta_edge.edge_runtime.layer import make_adaptation_layer
 
     m = bundle.manifest
     graphs = m["variants"][variant]["graphs"]
@@ -126,12 +126,12 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _frame(uri: str | None, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
-    from adapters import open_source
+    from proxytta_edge.adapters import open_source
 
     if uri is None:
         real = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "tum_fr1_desk"
         if not real.is_dir():
-            from edge_runtime.bench import _random_frame
+            from proxytta_edge.edge_runtime.bench import _random_frame
 
             return _random_frame(h, w)
         uri = f"tum:{real}"

@@ -40,9 +40,9 @@ CONFIGS = {  # name: to_int8 keyword arguments ("fp16": the fp16 graph)
 
 
 def feeds_of(bundle, model, uri: str) -> tuple[list[dict[str, np.ndarray]], list[np.ndarray | None]]:
-    from adapters import open_source
-    from edge_runtime.bundle import FEATURES, rgb_to_input, sparse_to_input
-    from export.reduced_precision import adapter_outputs
+    from proxytta_edge.adapters import open_source
+    from proxytta_edge.edge_runtime.bundle import FEATURES, rgb_to_input, sparse_to_input
+    from proxytta_edge.export.reduced_precision import adapter_outputs
 
     enc = bundle.session(bundle.graph("encode", "fast"))
     names = [o.name for o in enc.get_outputs()]
@@ -62,10 +62,10 @@ def main(argv: list[str] | None = None) -> int:
     import onnxruntime as ort
     import torch
 
-    from edge_runtime.bundle import load_bundle
-    from export.model import load_model
-    from export.onnx_export import export_graph, predict_spec
-    from export.reduced_precision import fold_batchnorms, predict_mae_mm, to_fp16, to_int8
+    from proxytta_edge.edge_runtime.bundle import load_bundle
+    from proxytta_edge.export.model import load_model
+    from proxytta_edge.export.onnx_export import export_graph, predict_spec
+    from proxytta_edge.export.reduced_precision import fold_batchnorms, predict_mae_mm, to_fp16, to_int8
 
     p = argparse.ArgumentParser(prog="python tools/quant_study.py")
     p.add_argument("--model", default="models/default")
