@@ -222,3 +222,12 @@ def test_monitor_figures_reach_frames_csv_and_the_report(tiny_bundle, tmp_path, 
     assert "monitor" not in res["methods"]["none"]
     assert "Accuracy monitor" in (report / "report.md").read_text()
     assert (report / "monitor.png").stat().st_size > 10_000
+
+
+def test_adaptation_lowers_mae_on_a_short_shifted_stream(capsys):
+    """End to end, as a user runs it: the shipped bundle and presets on the built-in fogged sample, 12 frames. The
+    sign is what is guarded (both adapting methods below `none`, the frames' own ground truth), not a tuned figure."""
+    _, res = _replay(capsys, "--data", "synthetic:indoor?shift=fog&strength=0.6&frames=12&seed=2024",
+                     "--methods", "none,lz-lsm,proxytta-fast", "--trials", "1", "--threads", "1")
+    mae = {name: m["mae_mm"]["mean"] for name, m in res["methods"].items()}
+    assert mae["lz-lsm"] < mae["none"] and mae["proxytta-fast"] < mae["none"], mae
