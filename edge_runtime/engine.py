@@ -355,6 +355,12 @@ class Engine:
         if probe:
             t = time.perf_counter()
             monitor = self._probe(depth, image_feature, feats, sparse, held, index, skip, events)
+            # what the frame delivers sees every sparse point: the held-out ones only had to stay out of the loss
+            # and of the scored pass (predicting from 80 % of the points made every probe frame worse: +2.8 % MAE
+            # on tum_fr1_rpy_late for every adapting method, whatever its lr)
+            enc = dict(zip(self._encode_outputs, self.encode.run(None, {"rgb": rgb_to_input(rgb),
+                                                                         "sparse": sparse_to_input(sparse)})))
+            depth = self._predict(torch.from_numpy(enc["image_feature"]), {k: enc[k] for k in FEATURES})[0][0, 0]
             timings["monitor"] = _ms(t)
         self.stats.frames += 1
         self.stats.steps += steps

@@ -47,6 +47,9 @@ def test_held_out_points_never_enter_the_input_or_the_loss(bundle, frames):
     assert set(m) == {"heldout_err_adapted_mm", "heldout_err_source_mm", "heldout_points"}
     assert m["heldout_points"] == held.sum() and m["heldout_err_source_mm"] > 0 and eng.stats.monitor_probes == 1
     assert probe.timings_ms["monitor"] > 0
+    # what the probe frame delivers is predicted from every point again (only the scored pass lacks the held-out)
+    assert len(eng.encode.feeds) == 3 and np.array_equal(eng.encode.feeds[2]["sparse"].reshape(held.shape),
+                                                         frames[1].sparse)
 
 
 def test_monitor_resets_and_pauses_when_adaptation_is_worse_than_source(bundle, frames):
