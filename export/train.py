@@ -92,8 +92,8 @@ PRESETS: dict[str, TrainPreset] = {
     "sim2real": TrainPreset("sim2real", train=SOURCE_TRAIN[:1], val=SOURCE_VAL[:1], batch=8,
                             stage0=StageConfig(4, 200, 2e-3), stage_a=StageConfig(1, 100, 1e-3),
                             stage_b=StageConfig(1, 100, 1e-3), model=GUIDED, augment=True),
-    # the camera-guided default candidate: the guided network warm-started from the plain EdgeDC of models/default,
-    # trained on the guided recipe's sources and augmentation
+    # the guided network warm-started from the plain EdgeDC of models/default, on the guided recipe's sources and
+    # augmentation (models/camera: uses its image, better on TUM fr1/desk, worse on fr1/rpy and NYU; not shipped)
     "camera": TrainPreset("camera", train=SOURCE_TRAIN,
                           val=SOURCE_VAL, batch=8, stage0=StageConfig(10, 250, 1e-3),
                           stage_a=StageConfig(1, 150, 1e-3), stage_b=StageConfig(2, 150, 1e-3), model=GUIDED,
