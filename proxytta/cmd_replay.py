@@ -38,6 +38,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--presets", default=None, help="preset file (proxytta tune --presets FILE): its methods' "
                    "settings replace the bundle's presets")
+    p.add_argument("--no-monitor", action="store_true", help="switch the accuracy monitor off (no probe frames, no "
+                   "monitor resets): what a method does without it, e.g. to measure what the monitor saves")
     add_engine_arguments(p)
     add_method_arguments(p)
 

@@ -61,13 +61,15 @@ def resolve_methods(bundle: Any, names: str, args: argparse.Namespace, presets: 
 
 def engine_factory(bundle: Any, args: argparse.Namespace):
     from proxytta_edge.edge_runtime.engine import Engine
+    from proxytta_edge.edge_runtime.monitor import MonitorConfig
 
     check_engine_arguments(args)
     providers = args.providers.split(",") if args.providers else None
+    monitor = MonitorConfig(every=0) if getattr(args, "no_monitor", False) else None
 
     def make(method, trial: int):
         return Engine(bundle, method, mode=args.mode, providers=providers, threads=args.threads,
-                      budget_ms=args.budget_ms, predict_precision=args.precision)
+                      budget_ms=args.budget_ms, predict_precision=args.precision, monitor=monitor)
 
     return make
 

@@ -85,3 +85,19 @@ def test_probe_frames_run_on_the_full_variant(bundle, frames, name):
     res = [eng.process(f.rgb, f.sparse, k) for k, f in enumerate(frames[:2])]
     assert all(r.monitor is not None and r.monitor["heldout_err_source_mm"] > 0 for r in res)
     assert all(np.isfinite(r.depth).all() for r in res) and eng.stats.monitor_probes == 2
+
+
+def test_replay_no_monitor_switches_the_probes_off(bundle, frames):
+    """`replay --no-monitor` gives engines without probe frames (to measure what the monitor saves); by default
+    a frame at a probe index carries the monitor's figures."""
+    from proxytta_edge.cli import build_parser
+    from proxytta_edge.defaults import engine_factory, resolve_methods
+
+    f = frames[0]
+    for flags, probed in (([], True), (["--no-monitor"], False)):
+        args = build_parser().parse_args(["replay", "--bundle", str(bundle.path), *flags])
+        spec = resolve_methods(bundle, "lz", args)[0]
+        eng = engine_factory(bundle, args)(spec, 0)
+        probe_at = next((i for i in range(50) if eng.monitor.is_probe(i)), 9)  # 9: the default's first probe
+        res = eng.process(f.rgb, f.sparse, probe_at)
+        assert (res.monitor is not None) == probed and eng.monitor.config.enabled == probed
