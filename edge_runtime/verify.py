@@ -339,6 +339,13 @@ def info_text(bundle: Bundle) -> str:
     for name, p in m["presets"].items():
         lines.append(f"  {name:14} {p['updates']:19} {p['bn']:14} {p['w_z']:g}/{p['w_sm']:g}/{p['w_proxy']:g}  "
                      f"lr {p['lr']:g}  iter {p['inner_iter']}  {p.get('variant') or 'torch only'}")
+    chosen = m.get("presets_chosen") or {}
+    if chosen:  # written by `proxytta tune`: which streams and figure chose each setting
+        lines.append("presets chosen by a sweep (proxytta tune)")
+        for name, c in chosen.items():
+            setting = ", ".join(f"{k} {v:g}" if isinstance(v, float) else f"{k} {v}" for k, v in c["setting"].items())
+            lines.append(f"  {name:14} {setting or 'presets'}: {c['metric']} {c['value']:.2f} on "
+                         f"{', '.join(c['streams'])} ({c['trials']} trial(s))")
     parity = m.get("parity", {})
     lines.append(f"\nparity at export ({parity.get('data', 'no data')}): "
                  f"{'all checks passed' if parity.get('ok') else 'FAILED: ' + ', '.join(parity.get('failed', []))}")

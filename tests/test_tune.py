@@ -78,6 +78,9 @@ def test_tune_writes_a_new_bundle_with_its_presets_and_hashes(sweep, tiny_bundle
     src = load_bundle(tiny_bundle)
     assert bundle.manifest["files"] == src.manifest["files"] and src.presets["proxytta-fast"]["lr"] == 2e-4
     assert _replay_mae(capsys, "--bundle", str(new)) == _mae(results, TINY_STREAM, best_lr)
+    assert main(["info", str(new)]) == 0  # info says which stream chose each preset
+    info = capsys.readouterr().out
+    assert "presets chosen by a sweep" in info and f"lr {best_lr:g}: mae_mm" in info and f"on {OTHER}" in info
     # never over an existing folder; an unknown validation stream is named
     assert main(["tune", "--sweep", str(out), "--out", str(new)]) == 1
     assert "already exists" in capsys.readouterr().err
