@@ -45,10 +45,12 @@ MONITOR_KEYS = ("heldout_err_adapted_mm", "heldout_err_source_mm", "heldout_poin
 def replay(uri: str, methods: list[MethodSpec], factory: BackendFactory, *, trials: int, height: int, width: int,
            profile: dict[str, Any], progress: bool = True, max_frames: int | None = None,
            trial_ids: list[int] | None = None, corruption: str | None = None,
-           corrupt_sparse: bool = False) -> ReplayResult:
+           corrupt_sparse: bool = False, open_stream: Callable[..., Any] | None = None) -> ReplayResult:
     """`trial_ids` runs only those trials of range(trials) (a sweep cell is one trial); None runs them all.
     `corruption` (`NAME:SEVERITY`, adapters/corruptions.py) shifts every frame's image; None: the clean stream.
-    `corrupt_sparse` re-samples the sparse input on the corrupted image (else it stays the clean frame's)."""
+    `corrupt_sparse` re-samples the sparse input on the corrupted image (else it stays the clean frame's).
+    `open_stream(uri, **query)` replaces adapters.open_source (a sweep worker's frame cache); it must give the same
+    frames."""
     from tqdm import tqdm
 
     from proxytta_edge.adapters import open_source
@@ -61,7 +63,7 @@ def replay(uri: str, methods: list[MethodSpec], factory: BackendFactory, *, tria
     stats: dict[str, list[dict]] = {m.name: [] for m in methods}
     for trial in (range(trials) if trial_ids is None else trial_ids):
         shift = {"corrupt": corruption, "corrupt_sparse": int(corrupt_sparse)} if corruption else {}
-        source = open_source(uri, size=f"{height}x{width}", trial=trial, **shift)
+        source = (open_stream or open_source)(uri, size=f"{height}x{width}", trial=trial, **shift)
         backends = {m.name: factory(m, trial) for m in methods}
         total = len(source) if max_frames is None else min(len(source), max_frames)
         n_frames = total

@@ -12,10 +12,36 @@ import shutil
 import socket
 import tempfile
 import time
+from collections import OrderedDict
 from pathlib import Path
 from typing import Any
 
 _LOADED: dict[str, Any] = {}  # bundle hash -> Bundle, per worker process
+# the decoded (and sparse-sampled) frames of the last streams this worker read, by (URI, query): the cells of one
+# stream and trial (every method and setting) share them instead of reading and sampling the stream again
+_FRAMES: OrderedDict[tuple, list[Any]] = OrderedDict()
+FRAME_CACHE_STREAMS = 2  # at 240×320 about 0.85 MB a frame: two 150-frame streams ≈ 250 MB per worker
+
+
+def cached_stream(max_frames: int | None):
+    """An `open_stream` for edge_runtime.replay.replay that keeps the first `max_frames` frames (all when None)
+    of the streams it opened, least recently used out first."""
+    from proxytta_edge.adapters import open_source
+
+    def open_stream(uri: str, **query: Any) -> list[Any]:
+        key = (uri, max_frames, tuple(sorted(query.items())))
+        if key in _FRAMES:
+            _FRAMES.move_to_end(key)
+            return _FRAMES[key]
+        src = open_source(uri, **query)
+        n = len(src) if max_frames is None else min(len(src), max_frames)
+        frames = [src[i] for i in range(n)]
+        _FRAMES[key] = frames
+        while len(_FRAMES) > FRAME_CACHE_STREAMS:
+            _FRAMES.popitem(last=False)
+        return frames
+
+    return open_stream
 
 
 def bundle_files(folder: str | Path, manifest: dict[str, Any]) -> dict[str, bytes]:
@@ -63,6 +89,6 @@ def run_cell(cell: dict[str, Any], bundle_src: dict[str, Any], threads: int) -> 
     ns = argparse.Namespace(mode=cell["mode"], providers=None, threads=threads, budget_ms=None, precision="fp32")
     result = replay(cell["data"], [spec], engine_factory(bundle, ns), trials=cell["trial"] + 1,
                     trial_ids=[cell["trial"]], height=bundle.height, width=bundle.width, profile=bundle.profile,
-                    progress=False, max_frames=cell["frames"])
+                    progress=False, max_frames=cell["frames"], open_stream=cached_stream(cell["frames"]))
     return {"rows": result.rows, "frames": result.frames, "guard": result.methods[spec.name].get("guard"),
             "wall_s": time.perf_counter() - t0, "threads": threads, "node": socket.gethostname(), "pid": os.getpid()}

@@ -161,3 +161,35 @@ def test_grid_file_and_its_errors(tiny_bundle, tmp_path, capsys):
     assert len(err) == 1 and "NAME:SEVERITY" in err[0]
     assert main(["sweep", "--out", str(tmp_path / "o"), "--bundle", str(tiny_bundle), "--lr", "fast"]) == 1
     assert "'fast' is not a number" in capsys.readouterr().err
+
+
+def test_a_worker_reads_a_stream_once_for_all_its_cells_and_replays_the_same(tiny_bundle):
+    """The cells of one stream and trial share the decoded, sparse-sampled frames in their worker (an LRU of two
+    streams); a replay through that cache gives the figures of one that reads the stream itself."""
+    import argparse
+
+    import numpy as np
+
+    from proxytta_edge.defaults import engine_factory
+    from proxytta_edge.edge_runtime.bundle import load_bundle
+    from proxytta_edge.edge_runtime.methods import methods_from_manifest
+    from proxytta_edge.edge_runtime.replay import replay
+    from proxytta_edge.sweeps import cell
+
+    cell._FRAMES.clear()
+    open_stream = cell.cached_stream(4)
+    a = open_stream(TINY_STREAM, size="48x64", trial=0)
+    assert open_stream(TINY_STREAM, size="48x64", trial=0) is a and len(a) == 4 and len(cell._FRAMES) == 1
+    b = open_stream(TINY_STREAM, size="48x64", trial=1)  # another trial: its own sparse points
+    assert b is not a and not np.array_equal(a[0].sparse, b[0].sparse)
+    open_stream(TINY_STREAM, size="48x64", trial=2)
+    assert len(cell._FRAMES) == 2 and open_stream(TINY_STREAM, size="48x64", trial=0) is not a  # trial 0 left
+
+    bundle = load_bundle(tiny_bundle)
+    spec = methods_from_manifest(bundle.presets)["lz"]
+    ns = argparse.Namespace(mode="adapt-then-predict", providers=None, threads=1, budget_ms=None, precision="fp32")
+    kw = dict(trials=2, trial_ids=[1], height=bundle.height, width=bundle.width, profile=bundle.profile,
+              progress=False, max_frames=4)
+    plain = replay(TINY_STREAM, [spec], engine_factory(bundle, ns), **kw)
+    cached = replay(TINY_STREAM, [spec], engine_factory(bundle, ns), open_stream=cell.cached_stream(4), **kw)
+    assert [r["mae_mm"] for r in cached.rows] == [r["mae_mm"] for r in plain.rows] and len(plain.rows) == 4
