@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-# ops that only move or reinterpret a weight on its way to a Conv (`export.onnx_export.ort_friendly` writes them)
+# ops that only move or reinterpret a weight on its way to a Conv (`export.ort_forms.ort_friendly` writes them)
 _LAYOUT_OPS = ("Reshape", "Transpose", "Gather", "Pad", "Identity", "Cast", "DequantizeLinear")
 
 
@@ -58,6 +58,8 @@ def graph_macs(path: str | Path) -> int:
             positions = x if node.op_type == "ConvTranspose" else y  # where each weight entry is applied
             if not (w and positions and len(positions) >= 3) or 0 in w or 0 in positions:
                 continue
+            if node.op_type == "Conv" and w[1:] == [1, 1, 1] and _attr(node, "group") == w[0]:
+                continue  # a depthwise 1×1 conv is a per-channel scale (ort_forms' ReLU masks), not MAC work
             n_pos = positions[0] * int(np.prod(positions[2:]))
             nnz = weight_nonzeros(node.input[1])
             if nnz is None:  # a weight computed at run time: the dense count

@@ -31,6 +31,7 @@ from proxytta_edge.edge_runtime.methods import method_table
 from .model import EdgeDC, count_parameters, to_tensors
 from .onnx_export import (GraphSpec, adapt_step_spec, bn_param_names, bn_stat_values, bn_values, encode_spec,
                           export_graph, null_feature, predict_spec, proxy_target_spec, run_spec, variant_model)
+from .ort_forms import INT8_ORT_PASSES
 from .proxy import ProxyHeads
 from .reduced_precision import (DEFAULT_MAX_REL_CHANGE, adapter_outputs, fold_batchnorms, predict_mae_mm, refusal,
                                 to_fp16, to_int8)
@@ -247,11 +248,14 @@ def _reduced_precision(staging: Path, ref: _Reference, model: EdgeDC, frames: li
     profile = model.profile.to_dict()
     fp32 = ort.InferenceSession(str(staging / graph_file("predict", "fast")), providers=["CPUExecutionProvider"])
     mae32 = predict_mae_mm(fp32, eval_feeds, gts, profile)
-    folded = export_graph(predict_spec(fold_batchnorms(model), "fast", ref.pool0), opset)
+    spec = predict_spec(fold_batchnorms(model), "fast", ref.pool0)
     protos, figures = {}, {}
     for kind, wanted in (("fp16", fp16), ("int8", int8)):
         if not wanted:
             continue
+        # int8 gets ort_forms' first pass only: the later ones split a conv into a sum of convs, and each part
+        # would be rounded to uint8 on its own
+        folded = export_graph(spec, opset, ort_passes=None if kind == "fp16" else INT8_ORT_PASSES)
         proto = to_fp16(folded) if kind == "fp16" else to_int8(folded, feeds(calib))
         stamp(proto, {**stamp_props, "graph_role": f"predict_{kind}", "variant": "fast"})
         name = graph_file(f"predict_{kind}", "fast")
@@ -294,8 +298,11 @@ def _swap_in(staging: Path, out: Path) -> None:
 def export_bundle(model: EdgeDC, heads: ProxyHeads | None, height: int, width: int, out: str | Path,
                   variants: Iterable[str] = VARIANTS, fp16: bool = False, int8_calib: str | None = None,
                   opset: int | None = None, parity_uri: str | None = None, parity_frames: int = PARITY_FRAMES_STORED,
-                  progress: bool = True, max_rel_change: float = DEFAULT_MAX_REL_CHANGE) -> "ExportResult":
-    """Export a bundle folder; returns its path, manifest and the verify checks run on it."""
+                  progress: bool = True, max_rel_change: float = DEFAULT_MAX_REL_CHANGE,
+                  presets_from: str | Path | None = None) -> "ExportResult":
+    """Export a bundle folder; returns its path, manifest and the verify checks run on it.
+    `presets_from`: a bundle exported from the same weights whose tuned presets (and the record of what chose them)
+    the new bundle keeps, e.g. when a kit version re-exports a model in faster graph forms."""
     from tqdm import tqdm
 
     from proxytta_edge.edge_runtime.verify import parity_figures, run_checks
@@ -315,6 +322,7 @@ def export_bundle(model: EdgeDC, heads: ProxyHeads | None, height: int, width: i
         raise KitError("--fp16 / --int8 make reduced-precision copies of the fast variant's predict graph: "
                        "export with --variant fast or both")
     out = Path(out)
+    carried = _tuned_presets(presets_from, model) if presets_from is not None else None
     parity_uri = parity_uri or default_parity_uri(height, width)
     steps = 3 + 3 * len(variants) + int(fp16) + int(bool(int8_calib)) + 2
     bar = tqdm(total=steps, desc="export", unit="step", disable=not progress, leave=True)
@@ -358,6 +366,9 @@ def export_bundle(model: EdgeDC, heads: ProxyHeads | None, height: int, width: i
             bar.update(len(extra))
         step("manifest")
         manifest = _manifest(model, heads, height, width, variants, ref, protos, staging, created, reduced)
+        if carried is not None:
+            manifest["presets"].update(carried["presets"])
+            manifest["presets_chosen"] = carried["presets_chosen"]
         atomic_write_text(staging / MANIFEST, json.dumps(manifest, indent=2))
         bar.update()
         step("verify")
@@ -375,6 +386,20 @@ def export_bundle(model: EdgeDC, heads: ProxyHeads | None, height: int, width: i
         for leftover in out.parent.glob(f".{out.name}.staging-{os.getpid()}"):
             shutil.rmtree(leftover, ignore_errors=True)
     return ExportResult(out, manifest, checks, time.perf_counter() - t0)
+
+
+def _tuned_presets(source: str | Path, model: EdgeDC) -> dict[str, Any]:
+    """The presets and presets_chosen of a bundle made from these very weights (presets are chosen on a model's
+    predictions; graph forms that differ only by float rounding do not change them)."""
+    from .archs import weights_sha256
+
+    src = load_bundle(source)
+    want, got = weights_sha256(model), src.manifest.get("model", {}).get("weights_sha256")
+    if got != want:
+        raise KitError(f"--presets-from {source}: exported from other weights (weights_sha256 {str(got)[:12]}…, this "
+                       f"model {want[:12]}…); presets chosen on one model do not carry over to another")
+    chosen = {name: {**rec, "carried_from": str(source)} for name, rec in src.manifest.get("presets_chosen", {}).items()}
+    return {"presets": src.manifest["presets"], "presets_chosen": chosen}
 
 
 def _manifest(model: EdgeDC, heads: ProxyHeads, height: int, width: int, variants: list[str], ref: _Reference,

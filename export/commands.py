@@ -32,6 +32,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--parity-frames", type=int, default=2,
                         help="frames whose inputs and torch outputs parity.safetensors keeps (about 3 MB each at "
                              "240x320; default 2)")
+    parser.add_argument("--presets-from", metavar="BUNDLE", help="keep the tuned presets of this bundle, exported from "
+                        "the same weights (checked), e.g. re-exporting bundles/default with a newer kit")
     parser.add_argument("--quiet", action="store_true", help="no progress display")
 
 
@@ -51,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
     result = export_bundle(model, heads, args.height, args.width, args.out, variants=variants, fp16=args.fp16,
                            int8_calib=args.calib if args.int8 else None, opset=args.opset, parity_uri=args.parity,
                            parity_frames=args.parity_frames, progress=not args.quiet,
-                           max_rel_change=args.max_accuracy_loss / 100)
+                           max_rel_change=args.max_accuracy_loss / 100, presets_from=args.presets_from)
     m = result.manifest
     sizes = ", ".join(f"{name} {g['size_bytes'] / 1e6:.2f} MB" for name, g in m["graphs"].items())
     print(f"wrote {result.path} in {result.seconds:.0f} s: {sizes}")

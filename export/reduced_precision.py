@@ -71,7 +71,16 @@ def full_resolution_nodes(proto: Any) -> list[str]:
     shapes = {vi.name: [d.dim_value for d in vi.type.tensor_type.shape.dim]
               for vi in list(g.input) + list(g.value_info) + list(g.output)}
     full = max((s[-2:] for s in shapes.values() if len(s) == 4), key=lambda hw: hw[0] * hw[1])
-    return [n.name for n in g.node if any(shapes.get(o, [])[-2:] == full for o in n.output)]
+    at_full = {n.name for n in g.node if any(shapes.get(o, [])[-2:] == full for o in n.output)}
+    # a head that ort_forms moved onto sub-pixel phases (a conv whose output only a full-resolution
+    # DepthToSpace reads) is still the head
+    readers: dict[str, list] = {}
+    for n in g.node:
+        for i in n.input:
+            readers.setdefault(i, []).append(n)
+    phases = {n.name for n in g.node for o in n.output
+              if readers.get(o) and all(r.op_type == "DepthToSpace" and r.name in at_full for r in readers[o])}
+    return [n.name for n in g.node if n.name in at_full | phases]
 
 
 def to_int8(proto: Any, feeds: list[dict[str, np.ndarray]], method: str = "percentile", keep_head: bool = True,

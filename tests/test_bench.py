@@ -47,11 +47,11 @@ def test_flop_counter_against_a_hand_computed_graph(tmp_path):
 
 
 def test_flop_counter_counts_the_subpixel_rewrite_as_the_transposed_conv(tmp_path):
-    """proxytta_edge.export.onnx_export.ort_friendly turns a ConvTranspose into a Conv over sub-pixel phases (zero taps, weight
+    """proxytta_edge.export.ort_forms.ort_friendly turns a ConvTranspose into a Conv over sub-pixel phases (zero taps, weight
     rearranged in the graph when shared): the useful work, and the result, stay the same."""
     import onnxruntime as ort
 
-    from proxytta_edge.export.onnx_export import ort_friendly
+    from proxytta_edge.export.ort_forms import ort_friendly
 
     rng = np.random.default_rng(1)
     w = rng.standard_normal((6, 3, 3, 3)).astype(np.float32)  # a stride-2 conv's input gradient: k3 s2 p1 op1

@@ -127,8 +127,10 @@ def test_perturbed_weight_in_adapt_step_is_caught(exported, tmp_path, capsys):
     path = folder / "adapt_step.onnx"
     m = onnx.load(str(path))
     convs = {n.input[1] for n in m.graph.node if n.op_type == "Conv"}
-    # the output conv (one output channel): in a random net some inner branches barely reach the depth
-    init = next(i for i in m.graph.initializer if i.name in convs and i.dims[0] == 1)
+    # the output conv (one output channel, or its 2×2 sub-pixel phases: 4): in a random net some inner branches
+    # barely reach the depth
+    init = next(i for i in m.graph.initializer if i.name in convs and len(i.dims) == 4 and i.dims[0] <= 4
+                and i.dims[1] > 1)
     w = numpy_helper.to_array(init)
     init.CopyFrom(numpy_helper.from_array((w * 1.05).astype(np.float32), init.name))
     onnx.save(m, str(path))

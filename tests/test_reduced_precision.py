@@ -18,8 +18,8 @@ def test_refusal_rule():
 
 
 def test_full_resolution_nodes_are_the_head(tiny_bundle):
-    """The nodes at the input resolution (the last upsampling, the output conv, the logit-space residual) and
-    nothing at a lower one."""
+    """The nodes at the input resolution (the last upsampling, the output conv, the logit-space residual), and a
+    conv that only a full-resolution DepthToSpace reads (the head on sub-pixel phases, ort_forms), nothing else."""
     proto = onnx.shape_inference.infer_shapes(onnx.load(str(tiny_bundle / "predict.onnx")))
     names = set(full_resolution_nodes(proto))
     shapes = {vi.name: [d.dim_value for d in vi.type.tensor_type.shape.dim]
@@ -29,8 +29,16 @@ def test_full_resolution_nodes_are_the_head(tiny_bundle):
     convs = [n for n in proto.graph.node if n.op_type in ("Conv", "ConvTranspose")]
     head = [n for n in convs if n.name in names]
     assert head and len(head) < len(convs)
+    readers = {}
+    for n in proto.graph.node:
+        for i in n.input:
+            readers.setdefault(i, []).append(n)
     for n in convs:
-        assert (shapes[n.output[0]][-2:] == list(TINY_SIZE)) == (n.name in names), n.name
+        full = shapes[n.output[0]][-2:] == list(TINY_SIZE)
+        to_full = all(r.op_type == "DepthToSpace" and shapes[r.output[0]][-2:] == list(TINY_SIZE)
+                      for r in readers[n.output[0]])
+        assert (full or to_full) == (n.name in names), n.name
+    assert any(n.op_type == "DepthToSpace" for n in proto.graph.node if n.name in names)
 
 
 def test_export_refuses_a_graph_over_the_threshold(tiny_model_dir, tmp_path, capsys):

@@ -88,6 +88,32 @@ def test_tune_writes_a_new_bundle_with_its_presets_and_hashes(sweep, tiny_bundle
     assert "'tum:/x' is not a stream of the sweep" in capsys.readouterr().err
 
 
+def test_a_re_export_keeps_the_tuned_presets_of_the_same_weights(sweep, tiny_bundle, tmp_path, capsys):
+    """`export --presets-from` carries a tuned bundle's presets and their record into a new export of the very
+    weights (graph forms change between kit versions, the model's best settings do not); other weights are refused."""
+    out, _ = sweep
+    tuned = tmp_path / "tuned"
+    assert main(["tune", "--sweep", str(out), "--out", str(tuned), "--streams", OTHER]) == 0
+    chosen = load_bundle(tuned).manifest["presets_chosen"]
+    model_dir = tiny_bundle.parent / "model"
+    again = tmp_path / "again"
+    assert main(["export", "--model", str(model_dir), "--height", "48", "--width", "64", "--out", str(again),
+                 "--variant", "fast", "--parity", TINY_STREAM, "--presets-from", str(tuned), "--quiet"]) == 0
+    m = load_bundle(again).manifest
+    assert m["presets"]["proxytta-fast"] == load_bundle(tuned).manifest["presets"]["proxytta-fast"]
+    assert m["presets_chosen"]["proxytta-fast"]["value"] == chosen["proxytta-fast"]["value"]
+    assert m["presets_chosen"]["proxytta-fast"]["carried_from"] == str(tuned)
+    from proxytta_edge.export.model import save_model
+    from tests.conftest import tiny_model
+
+    save_model(*tiny_model(seed=1), tmp_path / "other")
+    capsys.readouterr()
+    assert main(["export", "--model", str(tmp_path / "other"), "--height", "48", "--width", "64", "--out",
+                 str(tmp_path / "x"), "--variant", "fast", "--parity", TINY_STREAM, "--presets-from", str(tuned),
+                 "--quiet"]) == 1
+    assert "exported from other weights" in capsys.readouterr().err and not (tmp_path / "x").exists()
+
+
 @pytest.mark.parametrize("doc,msg", [
     ({"schema": "other/1", "presets": {}}, "schema is 'other/1'"),
     ({"schema": "proxytta-presets/1", "presets": {"lz": {"name": "lz", "updates": "adapter", "bn": "running",
