@@ -73,6 +73,7 @@ class EngineStats:
     restores: int = 0  # rollbacks + resets to source, by the guard or the monitor
     rollbacks: int = 0  # to the last good snapshot
     sparse_skipped: int = 0
+    frames_undone: int = 0  # steps undone because the loss rose within the frame
     snapshots: int = 0
     monitor_probes: int = 0
     monitor_actions: int = 0
@@ -81,7 +82,7 @@ class EngineStats:
 
     def to_dict(self) -> dict[str, Any]:
         counters = ("frames", "steps", "nan_steps", "budget_skipped", "budget_shortened", "restores", "rollbacks",
-                    "sparse_skipped", "snapshots", "monitor_probes", "monitor_actions", "paused_frames")
+                    "sparse_skipped", "frames_undone", "snapshots", "monitor_probes", "monitor_actions", "paused_frames")
         return {**{k: getattr(self, k) for k in counters}, "events": [e.to_dict() for e in self.events]}
 
 
@@ -156,9 +157,9 @@ class Engine:
                         (("w_z", method.w_z), ("w_sm", method.w_sm), ("w_proxy", method.w_proxy),
                          ("proxy_cutoff", method.proxy_cutoff))}
         self._source = self._snapshot()
+        self.monitor = AccuracyMonitor(monitor)
         self.optimizer = self._make_optimizer()
         self.guard = DivergenceGuard(guard or GuardConfig())
-        self.monitor = AccuracyMonitor(monitor)
         self.stats = EngineStats()
         self._step_ms: float | None = None  # running estimate of one inner step, for the frame budget
         self._predict_ms: float | None = None
@@ -167,7 +168,8 @@ class Engine:
     def _make_optimizer(self) -> "Adam | None":
         if not self.params or self.method.inner_iter == 0:
             return None
-        return Adam(self.params, lr=self.method.lr, betas=(0.9, 0.999))
+        # the monitor scales the learning rate down each time it had to stop a harmful adaptation
+        return Adam(self.params, lr=self.method.lr * self.monitor.lr_scale, betas=(0.9, 0.999))
 
     def _snapshot(self) -> dict[str, torch.Tensor]:
         snap = {f"adapter.{k}": v.detach().clone() for k, v in self.layer.state_dict().items()}
@@ -310,6 +312,8 @@ class Engine:
         n_steps = self._planned_steps(index, t_frame, events) if skip is None else 0
         if n_steps:
             constants = {**feats, **{k: enc[k] for k in LOSS_CONSTANTS}, **self.weights}
+            start = self._full_snapshot() if self.guard.config.enabled else None  # undone if the loss runs away
+            first_loss = None
             for k in range(n_steps):
                 t = time.perf_counter()
                 p_t = self._proxy_target(feats)  # every step: the layer (and BN affine) changed since the last one
@@ -324,13 +328,19 @@ class Engine:
                 ok = self._apply_gradients(a, out, index, events)
                 timings["backward_optimizer"] += _ms(t)
                 losses = {name: float(out[name]) for name in self._loss_terms}
+                first_loss = losses["loss"] if first_loss is None else first_loss
                 if ok:
                     steps += 1
                     depth, last_out = out["depth"], out
                 self._step_ms = _ema(self._step_ms, (timings["proxy_target"] + timings["adapt_step"] +
                                                      timings["backward_optimizer"]) / (k + 1))
-            why = self.guard.check_loss(losses.get("loss", float("nan")))
-            if why:
+            why = self.guard.check_frame(first_loss, losses.get("loss"))
+            if why and start is not None:
+                self._restore_snapshot(start)  # weights, statistics and Adam state as the frame found them
+                self.stats.frames_undone += 1
+                events.append(self._event(index, "frame-undone", f"{why}; its {steps} steps undone"))
+                steps, depth = 0, None
+            elif why := self.guard.check_loss(losses.get("loss", float("nan"))):
                 events.append(self._recover(index, "divergence", why))
                 depth = None
 

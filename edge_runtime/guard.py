@@ -1,6 +1,8 @@
-"""Keeping adaptation safe online: drop non-finite steps, skip frames with (almost) no sparse points, and when the
-loss runs far above its recent level or the prediction collapses, roll back to the last good snapshot (taken while
-the loss was stable), resetting to the source weights only when that fails too."""
+"""Keeping adaptation safe online: drop non-finite steps, skip frames with (almost) no sparse points, undo a frame's
+steps when its loss rose within the frame (a learning rate that ruins the weights in one step: no history needed,
+so it works from the first frame), and when the loss runs far above its recent level or the prediction collapses,
+roll back to the last good snapshot (taken while the loss was stable), resetting to the source weights only when
+that fails too."""
 from __future__ import annotations
 
 from collections import deque
@@ -15,6 +17,7 @@ class GuardConfig:
     window: int = 30  # frames of loss history
     warmup: int = 5  # frames before the loss test may fire
     loss_factor: float = 4.0  # fire when the frame's loss exceeds factor × the recent median
+    frame_loss_factor: float = 2.0  # undo a frame's steps when its last step's loss exceeds this × its first step's
     collapse_std_m: float = 1e-3  # fire when the predicted depth is (almost) constant
     collapse_bound_frac: float = 0.95  # ... or when this share of pixels sits on the output bounds
     enabled: bool = True
@@ -28,7 +31,7 @@ class GuardConfig:
 @dataclass
 class Event:
     frame: int
-    kind: str  # "nan-step", "divergence", "collapse", "rollback", "reset", "sparse-skip", "budget-skip",
+    kind: str  # "nan-step", "frame-undone", "divergence", "collapse", "rollback", "reset", "sparse-skip", "budget-skip",
     #            "budget-short", "monitor-rollback", "monitor-resume", "state-load-failed"
     detail: str
 
@@ -64,6 +67,18 @@ class DivergenceGuard:
         stable = len(self.history) >= c.warmup and loss <= c.stable_factor * float(np.median(self.history))
         self.stable_run = self.stable_run + 1 if stable else 0
         self.history.append(loss)
+        return None
+
+    def check_frame(self, first: float | None, last: float | None) -> str | None:
+        """Why the frame's steps must be undone (its loss, measured before each step, rose within the frame), or
+        None. The first step's loss is that of the weights the frame started from."""
+        c = self.config
+        if not c.enabled or first is None or last is None or not np.isfinite(first):
+            return None
+        if not np.isfinite(last):  # that step was dropped, but the ones before it had already run away
+            return f"loss became non-finite within the frame (its first step's {first:.4g})"
+        if first > 0 and last > c.frame_loss_factor * first:
+            return f"loss rose within the frame: {last:.4g} > {c.frame_loss_factor:g} × its first step's {first:.4g}"
         return None
 
     def snapshot_due(self) -> bool:

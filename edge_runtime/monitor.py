@@ -5,7 +5,12 @@ input, so from the loss too (the loss constants are computed from that input), a
 prediction against the source one (the source weights on the same input: one extra predict pass, on probe frames
 only). When the adapted error exceeds the source error by more than `margin` over the last `window` probes, the
 engine resets to the source weights and pauses adaptation for `pause_frames` frames (doubled each time it acts
-again without a good window in between): adaptation can then be worse than none only between two probes."""
+again without a good window in between): adaptation can then be worse than none only between two probes.
+
+A setting harmful once is likely harmful again, and one that ruins the weights within a frame would do it again
+between two probes: so each action also scales the learning rate down (`backoff`, the engine builds the resumed
+optimiser with `lr_scale`), and the first `probation` frames after a pause are each probed and judged alone, so
+that a resumed adaptation that is still worse is stopped at its first frame, not a window later."""
 from __future__ import annotations
 
 from collections import deque
@@ -23,6 +28,8 @@ class MonitorConfig:
     pause_frames: int = 30  # adaptation pauses this long after acting (doubling while it keeps acting)
     min_points: int = 10  # held-out points a probe needs to count
     first: int = 9  # no probe before this frame (adaptation has barely started; short streams stay unprobed)
+    probation: int = 4  # after a pause, this many frames are each probed and judged alone
+    backoff: float = 0.5  # each action multiplies the learning rate the adaptation resumes with by this
     seed: int = 0
 
     @property
@@ -37,10 +44,14 @@ class AccuracyMonitor:
         self.probes: deque[tuple[float, float, int]] = deque(maxlen=self.config.window)
         self.paused_until = -1
         self.pause = self.config.pause_frames
+        self.lr_scale = 1.0  # of the method's lr, after the actions so far
+
+    def on_probation(self, index: int) -> bool:
+        return 0 <= self.paused_until <= index < self.paused_until + self.config.probation
 
     def is_probe(self, index: int) -> bool:
         c = self.config
-        return c.enabled and index >= c.first and index % c.every == c.every - 1
+        return c.enabled and ((index >= c.first and index % c.every == c.every - 1) or self.on_probation(index))
 
     def paused(self, index: int) -> bool:
         return index < self.paused_until
@@ -64,18 +75,22 @@ class AccuracyMonitor:
         if points < c.min_points or not (np.isfinite(adapted_mm) and np.isfinite(source_mm)):
             return None
         self.probes.append((adapted_mm, source_mm, points))
-        if len(self.probes) < c.window:
+        probation = self.on_probation(index)
+        window = list(self.probes)[-1:] if probation else list(self.probes)
+        if len(window) < (1 if probation else c.window):
             return None
-        w = np.array([p[2] for p in self.probes], float)
-        adapted = float(np.average([p[0] for p in self.probes], weights=w))
-        source = float(np.average([p[1] for p in self.probes], weights=w))
+        w = np.array([p[2] for p in window], float)
+        adapted = float(np.average([p[0] for p in window], weights=w))
+        source = float(np.average([p[1] for p in window], weights=w))
         if adapted <= (1 + c.margin) * source:
             self.pause = c.pause_frames  # a good window: the next pause starts short again
             return None
         self.probes.clear()
         self.paused_until = index + 1 + self.pause
-        why = (f"held-out error adapted {adapted:.1f} mm > source {source:.1f} mm over {c.window} probes; "
-               f"adaptation paused for {self.pause} frames")
+        self.lr_scale *= c.backoff
+        over = "on a probation frame" if probation else f"over {c.window} probes"
+        why = (f"held-out error adapted {adapted:.1f} mm > source {source:.1f} mm {over}; adaptation paused for "
+               f"{self.pause} frames, then resumes at {self.lr_scale:g}× the learning rate")
         self.pause *= 2
         return why
 

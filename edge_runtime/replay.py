@@ -115,7 +115,7 @@ def summarise(rows: list[dict[str, Any]], names: list[str], stats: dict[str, lis
         stages = sorted({k[3:] for r in mine for k in r if k.startswith("ms_") and k != "ms_total"})
         entry["stages_ms"] = {s: float(np.median([r.get(f"ms_{s}", 0.0) for r in mine])) for s in stages}
         if stats and stats.get(name):
-            keys = ("nan_steps", "budget_skipped", "budget_shortened", "restores")
+            keys = ("nan_steps", "frames_undone", "budget_skipped", "budget_shortened", "restores")
             entry["guard"] = {k: int(sum(s.get(k, 0) for s in stats[name])) for k in keys}
         faith = monitor_faithfulness(rows, name)
         if faith is not None:

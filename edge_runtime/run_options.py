@@ -129,7 +129,7 @@ def _method_options() -> list[Option]:
 
 # ranges of GuardConfig's fields; a field without one is type-checked only
 _GUARD_RANGES: dict[str, dict[str, Any]] = {
-    "window": dict(min=1), "warmup": dict(min=0), "loss_factor": dict(min=1),
+    "window": dict(min=1), "warmup": dict(min=0), "loss_factor": dict(min=1), "frame_loss_factor": dict(min=1),
     "collapse_std_m": dict(min=0), "collapse_bound_frac": dict(min=0, min_inclusive=False, max=1),
 }
 _GUARD_EXAMPLE = ("enabled", "window", "warmup", "loss_factor")
@@ -147,7 +147,8 @@ def _field_comments(cls: type) -> dict[str, str]:
 # ranges of MonitorConfig's fields (edge_runtime/monitor.py: the held-out accuracy monitor)
 _MONITOR_RANGES: dict[str, dict[str, Any]] = {
     "every": dict(min=0), "holdout": dict(min=0, max=1), "window": dict(min=1), "margin": dict(min=0),
-    "pause_frames": dict(min=0), "min_points": dict(min=1), "seed": dict(min=0),
+    "pause_frames": dict(min=0), "min_points": dict(min=1), "probation": dict(min=0), "backoff": dict(min=0, max=1),
+    "seed": dict(min=0),
 }
 
 

@@ -230,3 +230,39 @@ def test_guard_rolls_back_to_the_last_good_snapshot_then_to_source(bundle, frame
     fired = [e for e in res.events if e.kind in ("divergence", "collapse")]
     assert len(fired) == 1 and "source weights restored" in fired[0].detail and eng.stats.rollbacks == 1
     assert all(torch.equal(eng._source[k], v) for k, v in eng.weights_state().items())
+
+
+@pytest.mark.parametrize("name", ["lz", "bn-adapt-loss"])
+def test_a_frame_whose_loss_rises_within_it_is_undone(bundle, frames, name):
+    """A learning rate that ruins the weights within one frame (here 1e3): the loss measured before the last step
+    exceeds frame_loss_factor × the first step's, so the frame's steps are undone (weights, statistics and Adam
+    state bit-exactly as the frame found them) and the frame is predicted with them; from the first frame on,
+    without any history. With the guard off the same setting delivers a far worse prediction."""
+    spec = methods_from_manifest(bundle.presets)[name].with_overrides(lr=1e3)
+    off = MonitorConfig(every=0)
+    eng = Engine(bundle, spec, monitor=off)
+    plain = Engine(bundle, methods_from_manifest(bundle.presets)["none"], monitor=off)
+    unguarded = Engine(bundle, spec, guard=GuardConfig(enabled=False), monitor=off)
+    before = {k: v.clone() for k, v in eng.weights_state().items()}
+    f = frames[0]
+    r = eng.process(f.rgb, f.sparse, 0)
+    kinds = [e.kind for e in r.events]  # a step that went non-finite is dropped first ("nan-step")
+    assert kinds[-1] == "frame-undone" and set(kinds) <= {"nan-step", "frame-undone"}
+    assert r.steps == 0 and eng.stats.frames_undone == 1
+    assert all(torch.equal(before[k], v) for k, v in eng.weights_state().items())
+    assert all(float(t.abs().sum()) == 0 for st in eng.optimizer.state.values() for t in st.values()
+               if torch.is_tensor(t) and t.dim() > 0)
+    # the source prediction (bn-adapt-loss runs the full variant's graphs: equal up to float rounding)
+    np.testing.assert_allclose(r.depth, plain.process(f.rgb, f.sparse, 0).depth, rtol=1e-5)
+    bad = unguarded.process(f.rgb, f.sparse, 0)
+    valid = f.gt > 0
+    err = lambda d: float(np.abs(d[valid] - f.gt[valid]).mean())  # noqa: E731
+    assert not np.isfinite(err(bad.depth)) or err(bad.depth) > 1.5 * err(r.depth)  # NaN: the worst of all
+
+
+def test_a_normal_setting_is_never_undone(bundle, frames):
+    """The shipped preset learns without its loss rising within a frame: nothing is undone."""
+    eng = Engine(bundle, methods_from_manifest(bundle.presets)["proxytta-fast"], monitor=MonitorConfig(every=0))
+    for k, f in enumerate(frames):
+        eng.process(f.rgb, f.sparse, k)
+    assert eng.stats.frames_undone == 0 and eng.stats.steps == 3 * len(frames)

@@ -101,3 +101,30 @@ def test_replay_no_monitor_switches_the_probes_off(bundle, frames):
         probe_at = next((i for i in range(50) if eng.monitor.is_probe(i)), 9)  # 9: the default's first probe
         res = eng.process(f.rgb, f.sparse, probe_at)
         assert (res.monitor is not None) == probed and eng.monitor.config.enabled == probed
+
+
+def test_after_a_pause_each_probation_frame_is_probed_and_judged_alone():
+    """The first `probation` frames after a pause are probes whatever `every` says, one worse probe there acts at
+    once (no window), and every action halves the learning rate the adaptation resumes with."""
+    mon = AccuracyMonitor(MonitorConfig(every=5, first=0, window=2, pause_frames=3, probation=2, min_points=1))
+    assert [k for k in range(10) if mon.is_probe(k)] == [4, 9]
+    assert mon.record(10.0, 9.0, 50, index=4) is None  # one probe of a window of 2: not yet
+    why = mon.record(10.0, 9.0, 50, index=9)
+    assert why and "over 2 probes" in why and mon.lr_scale == 0.5 and mon.paused_until == 13
+    assert [k for k in range(10, 20) if mon.is_probe(k)] == [13, 14, 19]  # probation 13, 14; then every 5th
+    assert mon.record(9.0, 9.0, 50, index=13) is None  # a good probation probe: adaptation goes on
+    why = mon.record(10.0, 9.0, 50, index=14)  # a bad one acts alone
+    assert why and "on a probation frame" in why and "0.25× the learning rate" in why and mon.lr_scale == 0.25
+
+
+def test_the_engine_resumes_at_the_backed_off_learning_rate(bundle, frames):
+    s = methods_from_manifest(bundle.presets)["lz"].with_overrides(lr=1e-9)  # no real learning: the damage stays
+    eng = Engine(bundle, s, guard=GuardConfig(enabled=False),
+                 monitor=MonitorConfig(every=1, window=1, pause_frames=1, min_points=1, first=0, margin=0.0))
+    assert eng.optimizer.param_groups[0]["lr"] == 1e-9
+    with torch.no_grad():
+        eng.layer.weight.mul_(10.0)
+    f = frames[0]
+    r = eng.process(f.rgb, f.sparse, 0)
+    assert [e.kind for e in r.events] == ["monitor-reset"] and eng.optimizer.param_groups[0]["lr"] == 0.5e-9
+    assert eng.monitor.is_probe(2) and eng.monitor.on_probation(2)  # paused at 1, probation from 2
