@@ -4,7 +4,7 @@ threads, alternating frame by frame (and which side goes first) so machine drift
 Per method and prediction mode: per-frame latency (median, p95) and stages of both sides, the speed-up
 (reference / runtime, medians), the MAE of both on the frames' ground truth, the work per frame counted from the
 ONNX graphs (conv and matmul FLOPs) and the runtime's achieved GFLOP/s, the adapt step's share of the machine's
-measured peak (a 2048² float32 matmul with the same threads); then, from a runtime-only subprocess (no torch
+measured peak (a 2048² float32 matmul with the same threads, sampled before and after the rows, the best kept); then, from a runtime-only subprocess (no torch
 reference, no exporter), its peak resident memory and its start-up time (bundle load → first prediction).
 
 The compiled reference (on by default, `--no-compiled` to skip) is the same torch loop under `torch.compile`
@@ -127,6 +127,9 @@ def run(args: argparse.Namespace) -> int:
     if args.frames < 1 or args.warmup < 0 or args.threads < 1:
         raise KitError("--frames and --threads must be ≥ 1, --warmup ≥ 0")
     torch.set_num_threads(args.threads)
+    # the peak is sampled before the timed rows and after them and the best kept: on a shared or throttling machine
+    # one short sample can catch a slow moment and inflate every share of it (seen here: 97 to 191 GFLOP/s)
+    peaks = [matmul_peak_gflops(args.threads)]
     bundle = load_bundle(args.bundle)
     model, heads = load_model(args.model or DEFAULT_MODEL, args.arch)
     check_matches_bundle(model, bundle.manifest, str(args.model or DEFAULT_MODEL), args.bundle)
@@ -183,14 +186,15 @@ def run(args: argparse.Namespace) -> int:
         frames_file = str(Path(tmp) / "frames.safetensors")
         save_frames(frames_file, [(f.rgb, f.sparse) for f in frames[:args.worker_frames]])
         workers = {m: _worker(args, str(bundle.path), m, frames_file) for m in dict.fromkeys(n for n, _ in todo)}
-    peak = matmul_peak_gflops(args.threads)
+    peaks.append(matmul_peak_gflops(args.threads))
+    peak = max(peaks)
     for e in results.values():
         e["achieved_share_of_peak"] = e["achieved_gflops"] / peak
         if "adapt_step_gflops" in e:
             e["adapt_step_share_of_peak"] = e["adapt_step_gflops"] / peak
     sizes = _size_rows(args, bundle, model, heads, todo, peak, workers) if args.size else []
     precisions = _precision_rows(args, bundle, table, frames)
-    _print_table(args, bundle, results, workers, peak, sizes, precisions)
+    _print_table(args, bundle, results, workers, peaks, sizes, precisions)
     main = results.get(HEADLINE) or next(iter(results.values()))
     headline_worker = workers.get(HEADLINE.split("/")[0]) or next(iter(workers.values()))
     if args.json:
@@ -198,6 +202,7 @@ def run(args: argparse.Namespace) -> int:
                "runtime_ms": main["runtime"]["total_ms"]["median"], "speedup": main["speedup"],
                "peak_rss_mb": headline_worker["peak_rss_mb"], "startup_ms": headline_worker["startup_ms"],
                "import_ms": headline_worker["import_ms"], "mae_rel_diff": main["mae_rel_diff"], "peak_gflops": peak,
+               "peak_gflops_samples": peaks,
                "adapt_step_share_of_peak": main.get("adapt_step_share_of_peak"),
                "frame_share_of_peak": main["achieved_share_of_peak"],
                "proxy_target_ms": main.get("proxy_target_ms"), "headline": HEADLINE
@@ -302,7 +307,7 @@ def _size_rows(args: argparse.Namespace, bundle, model, heads, todo: list[tuple[
     return rows
 
 
-def _print_table(args: argparse.Namespace, bundle, results: dict, workers: dict, peak: float,
+def _print_table(args: argparse.Namespace, bundle, results: dict, workers: dict, peaks: list[float],
                  sizes: list[dict], precisions: dict[str, dict]) -> None:
     compiled = args.compiled
     sides = "reference, compiled reference and runtime" if compiled else "reference and runtime"
@@ -342,7 +347,10 @@ def _print_table(args: argparse.Namespace, bundle, results: dict, workers: dict,
             st = e[side]["stages_ms"]
             if st:
                 print(f"  {key:<34} {side:<9} " + ", ".join(f"{s} {v:.1f}" for s, v in st.items()))
-    print(f"adapt step (runtime, per step; machine peak {peak:.1f} GFLOP/s, float32 matmul, {args.threads} threads):")
+    peak = max(peaks)
+    samples = ", ".join(f"{p:.1f}" for p in peaks)
+    print(f"adapt step (runtime, per step; machine peak {peak:.1f} GFLOP/s, float32 matmul, {args.threads} threads, "
+          f"best of samples before and after the rows: {samples}):")
     for key, e in results.items():
         if "adapt_step_ms" in e:
             print(f"  {key:<34} {e['adapt_step_ms']:.1f} ms, {e['gflop']['adapt_step_gflop']:.2f} GFLOP, "

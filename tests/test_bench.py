@@ -104,6 +104,8 @@ def test_bench_command_smoke(tiny_bundle, tiny_model_dir, capsys):
     assert result["speedup"] == pytest.approx(result["reference_ms"] / result["runtime_ms"])
     assert result["reference_ms"] > 0 and result["runtime_ms"] > 0
     assert 20 < result["peak_rss_mb"] < 2000 and result["startup_ms"] > 0 and result["peak_gflops"] > 0.1
+    # sampled before and after the timed rows, the best kept (one short sample can catch a slow moment)
+    assert len(result["peak_gflops_samples"]) == 2 and result["peak_gflops"] == max(result["peak_gflops_samples"])
     fast = result["methods"]["proxytta-fast/adapt-then-predict"]
     assert set(fast["runtime"]["stages_ms"]) == set(STAGES)  # every stage of the engine, proxy target included
     assert fast["runtime"]["stages_ms"]["adapt_step"] > 0 and fast["gflop_per_frame"] > 0
