@@ -76,9 +76,10 @@ class AccuracyMonitor:
             return None
         self.probes.append((adapted_mm, source_mm, points))
         probation = self.on_probation(index)
-        window = list(self.probes)[-1:] if probation else list(self.probes)
-        if len(window) < (1 if probation else c.window):
+        need = 1 if probation else c.window  # a probation probe is judged alone
+        if len(self.probes) < need:
             return None
+        window = list(self.probes)[-need:]
         w = np.array([p[2] for p in window], float)
         adapted = float(np.average([p[0] for p in window], weights=w))
         source = float(np.average([p[1] for p in window], weights=w))

@@ -31,7 +31,7 @@ from proxytta_edge.edge_runtime.methods import method_table
 from .model import EdgeDC, count_parameters, to_tensors
 from .onnx_export import (GraphSpec, adapt_step_spec, bn_param_names, bn_stat_values, bn_values, encode_spec,
                           export_graph, null_feature, predict_spec, proxy_target_spec, run_spec, variant_model)
-from .ort_forms import INT8_ORT_PASSES
+from .ort_forms import INT8_ORT_PASSES, ort_friendly
 from .proxy import ProxyHeads
 from .reduced_precision import (DEFAULT_MAX_REL_CHANGE, adapter_outputs, fold_batchnorms, predict_mae_mm, refusal,
                                 to_fp16, to_int8)
@@ -233,6 +233,7 @@ def _reduced_precision(staging: Path, ref: _Reference, model: EdgeDC, frames: li
                        ) -> tuple[dict[str, Any], dict[str, Any]]:
     """Writes predict_fp16/int8.onnx when its MAE change is within `max_rel_change` (reduced_precision.refusal);
     returns ({file: proto}, manifest 'reduced_precision', which records a refused graph's figures too)."""
+    import onnx
     import onnxruntime as ort
 
     enc = ort.InferenceSession(str(staging / graph_file("encode", "fast")), providers=["CPUExecutionProvider"])
@@ -248,14 +249,15 @@ def _reduced_precision(staging: Path, ref: _Reference, model: EdgeDC, frames: li
     profile = model.profile.to_dict()
     fp32 = ort.InferenceSession(str(staging / graph_file("predict", "fast")), providers=["CPUExecutionProvider"])
     mae32 = predict_mae_mm(fp32, eval_feeds, gts, profile)
-    spec = predict_spec(fold_batchnorms(model), "fast", ref.pool0)
+    raw = export_graph(predict_spec(fold_batchnorms(model), "fast", ref.pool0), opset, ort_forms=False)
     protos, figures = {}, {}
     for kind, wanted in (("fp16", fp16), ("int8", int8)):
         if not wanted:
             continue
         # int8 gets ort_forms' first pass only: the later ones split a conv into a sum of convs, and each part
         # would be rounded to uint8 on its own
-        folded = export_graph(spec, opset, ort_passes=None if kind == "fp16" else INT8_ORT_PASSES)
+        folded = ort_friendly(onnx.ModelProto.FromString(raw.SerializeToString()),
+                              None if kind == "fp16" else INT8_ORT_PASSES)
         proto = to_fp16(folded) if kind == "fp16" else to_int8(folded, feeds(calib))
         stamp(proto, {**stamp_props, "graph_role": f"predict_{kind}", "variant": "fast"})
         name = graph_file(f"predict_{kind}", "fast")

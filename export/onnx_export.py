@@ -241,10 +241,9 @@ def _quiet_exporter() -> Iterator[None]:
         log.setLevel(level)
 
 
-def export_graph(spec: GraphSpec, opset: int | None = None, ort_forms: bool = True,
-                 ort_passes: int | None = None) -> "onnx.ModelProto":  # noqa: F821
+def export_graph(spec: GraphSpec, opset: int | None = None, ort_forms: bool = True) -> "onnx.ModelProto":  # noqa: F821
     """Trace and export one graph; the ONNX inputs/outputs are exactly spec.inputs / spec.outputs.
-    `ort_forms`: apply `ort_friendly` (the rewrites onnxruntime runs faster), its first `ort_passes` (None: all)."""
+    `ort_forms`: apply `ort_friendly` (the rewrites onnxruntime runs faster)."""
     import onnx
 
     example = tuple(spec.inputs.values())
@@ -261,7 +260,7 @@ def export_graph(spec: GraphSpec, opset: int | None = None, ort_forms: bool = Tr
                            f"{list(spec.inputs)}, outputs {got_out} vs {spec.outputs}")
     proto = onnx.shape_inference.infer_shapes(proto, strict_mode=True)
     if ort_forms:
-        proto = onnx.shape_inference.infer_shapes(ort_friendly(proto, ort_passes), strict_mode=True)
+        proto = onnx.shape_inference.infer_shapes(ort_friendly(proto), strict_mode=True)
     onnx.checker.check_model(proto, full_check=True)
     return proto
 

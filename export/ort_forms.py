@@ -269,9 +269,7 @@ def _conv_transpose_as_conv(node, ctx: _Rewrite) -> list | None:
         src = w_name
         if narrow:
             src = ctx.names(f"{w_name}_channels")
-            nodes.append(helper.make_node("Slice", [w_name, ctx.add(np.array([lo], np.int64), "lo"),
-                                                    ctx.add(np.array([hi], np.int64), "hi"),
-                                                    ctx.add(np.array([1], np.int64), "axis")], [src]))
+            nodes.append(_channel_slice_node(w_name, lo, hi, src, ctx))
         padded, gh, gw, tr, kernel = (ctx.names(f"{w_name}_{x}") for x in ("padded", "gh", "gw", "perm", "subpixel"))
         nodes += [helper.make_node("Pad", [src, ctx.add(np.array([0, 0, 0, 0, 0, 0, 1, 1], np.int64), "pads")],
                                    [padded], mode="constant"),
@@ -333,14 +331,21 @@ def _weight_channels(w_name: str, lo: int, hi: int, ctx: _Rewrite, user_count: i
     """(nodes, name) of input channels lo:hi of a conv weight: a stored slice when only the rewritten nodes read
     the weight, else a Slice in the graph (constant-folded at load, so the file holds the weight once)."""
     import numpy as np
-    from onnx import helper
 
     if w_name in ctx.inits and len(ctx.consumers.get(w_name, [])) <= user_count:
         return [], ctx.add(np.ascontiguousarray(ctx.const(w_name)[:, lo:hi]), f"{w_name}_in{lo}")
     out = ctx.names(f"{w_name}_in{lo}")
-    return [helper.make_node("Slice", [w_name, ctx.add(np.array([lo], np.int64), "lo"),
-                                       ctx.add(np.array([hi], np.int64), "hi"),
-                                       ctx.add(np.array([1], np.int64), "axis")], [out])], out
+    return [_channel_slice_node(w_name, lo, hi, out, ctx)], out
+
+
+def _channel_slice_node(w_name: str, lo: int, hi: int, out: str, ctx: _Rewrite):
+    """Slice(w)[:, lo:hi] → out, a graph op on a weight (onnxruntime folds it once at load)."""
+    import numpy as np
+    from onnx import helper
+
+    return helper.make_node("Slice", [w_name, ctx.add(np.array([lo], np.int64), "lo"),
+                                      ctx.add(np.array([hi], np.int64), "hi"),
+                                      ctx.add(np.array([1], np.int64), "axis")], [out])
 
 
 def _conv_of_concat_as_sum(node, ctx: _Rewrite) -> list | None:

@@ -4,8 +4,9 @@ threads, alternating frame by frame (and which side goes first) so machine drift
 Per method and prediction mode: per-frame latency (median, p95) and stages of both sides, the speed-up
 (reference / runtime, medians), the MAE of both on the frames' ground truth, the work per frame counted from the
 ONNX graphs (conv and matmul FLOPs) and the runtime's achieved GFLOP/s, the adapt step's share of the machine's
-measured peak (a 2048² float32 matmul with the same threads, sampled before and after the rows, the best kept); then, from a runtime-only subprocess (no torch
-reference, no exporter), its peak resident memory and its start-up time (bundle load → first prediction).
+measured peak (a 2048² float32 matmul with the same threads, sampled before and after the rows, the best kept);
+then, from a runtime-only subprocess (no torch reference, no exporter), its peak resident memory and its start-up
+time (bundle load → first prediction).
 
 The compiled reference (on by default, `--no-compiled` to skip) is the same torch loop under `torch.compile`
 (TorchInductor, export/compiled_reference.py): what a user who wants speed from plain torch tries first. It joins the
