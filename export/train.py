@@ -62,6 +62,9 @@ SOURCE_TRAIN = [f"synthetic:indoor?frames=1600&seed=1&size=240x320&{_H1}",
 SOURCE_VAL = ["synthetic:indoor?frames=24&seed=99&size=240x320&sparse=harris",
               "7scenes:{real}/sevenscenes_redkitchen?frames=460:500:4&size=240x320&sparse=harris"]
 GUIDED = {"propagation": 6}
+# the same sources with 7-Scenes' colour image warped into its depth camera (adapters/readers/sevenscenes.py)
+REGISTERED_TRAIN = [u.replace("&size=", "&register=1&size=") if u.startswith("7scenes:") else u for u in SOURCE_TRAIN]
+REGISTERED_VAL = [u.replace("&size=", "&register=1&size=") if u.startswith("7scenes:") else u for u in SOURCE_VAL]
 
 PRESETS: dict[str, TrainPreset] = {
     # the recipe of the shipped models/default: plain EdgeDC, harris 0.5 % with density dropout, no photometric
@@ -98,6 +101,15 @@ PRESETS: dict[str, TrainPreset] = {
                           val=SOURCE_VAL, batch=8, stage0=StageConfig(10, 250, 1e-3),
                           stage_a=StageConfig(1, 150, 1e-3), stage_b=StageConfig(2, 150, 1e-3), model=GUIDED,
                           augment=True, init="models/default"),
+    # the camera recipe on registered 7-Scenes colour: does an image aligned with its depth teach the network to use it?
+    "camera-reg": TrainPreset("camera-reg", train=REGISTERED_TRAIN, val=REGISTERED_VAL, batch=8,
+                              stage0=StageConfig(10, 250, 1e-3), stage_a=StageConfig(1, 150, 1e-3),
+                              stage_b=StageConfig(2, 150, 1e-3), model=GUIDED, augment=True, init="models/default"),
+    # models/camera trained on: the same steps again on registered colour
+    "camera-reg-cont": TrainPreset("camera-reg-cont", train=REGISTERED_TRAIN, val=REGISTERED_VAL, batch=8,
+                                   stage0=StageConfig(10, 250, 1e-3), stage_a=StageConfig(1, 150, 1e-3),
+                                   stage_b=StageConfig(2, 150, 1e-3), model=GUIDED, augment=True,
+                                   init="models/camera"),
     # for tests and smoke runs: seconds, not minutes
     "tiny": TrainPreset(
         "tiny", size=(48, 64), crop=None, batch=4,

@@ -155,6 +155,48 @@ def test_sevenscenes_invalid_values_and_intrinsics(real, tmp_path):
         open_source(f"7scenes:{tmp_path}")
 
 
+def _edge_agreement(rgb: np.ndarray, depth: np.ndarray) -> float:
+    """Normalised correlation of image-gradient and log-depth-gradient magnitudes (the registration's fit score)."""
+    g = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    gi = cv2.GaussianBlur(np.hypot(cv2.Sobel(g, cv2.CV_32F, 1, 0), cv2.Sobel(g, cv2.CV_32F, 0, 1)), (0, 0), 1)
+    v = depth > 0
+    ld = np.log(np.where(v, depth, 1)).astype(np.float32)
+    gd = np.hypot(cv2.Sobel(ld, cv2.CV_32F, 1, 0), cv2.Sobel(ld, cv2.CV_32F, 0, 1))
+    inner = cv2.erode(v.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    gd = cv2.GaussianBlur(np.minimum(np.where(inner, gd, 0), 1.0), (0, 0), 1)
+    a, b = gd[20:-20, 20:-20], gi[20:-20, 20:-20]
+    return float((a * b).sum() / np.sqrt((a * a).sum() * (b * b).sum()))
+
+
+def test_sevenscenes_registration_aligns_colour_with_depth(real):
+    """Frames the model was not fitted on (it used 0:500:20): image edges meet depth edges far better."""
+    uri = f"7scenes:{real / 'sevenscenes_redkitchen'}?frames=5:500:50&size=240x320&{FAST}"
+    raw, reg = open_source(uri), open_source(uri + "&register=1")
+    before = np.mean([_edge_agreement(f.rgb, f.gt) for f in raw])
+    after_frames = list(reg)
+    after = np.mean([_edge_agreement(f.rgb, f.gt) for f in after_frames])
+    assert after > before + 0.07, (before, after)  # measured 0.316 → 0.427 on frames 5:500:25
+    np.testing.assert_array_equal(after_frames[0].gt, raw[0].gt)  # the depth is untouched
+    assert "warped into the depth camera" in after_frames[0].meta["note"]
+    with pytest.raises(SourceError, match="register='maybe'.*expected 1"):
+        open_source(uri + "&register=maybe")
+
+
+def test_sevenscenes_register_rgb_model():
+    """A vertical edge in the colour image lands where the fitted model puts it, parallax included."""
+    from proxytta_edge.adapters.readers.sevenscenes import REGISTRATION, register_rgb
+
+    rgb = np.zeros((480, 640, 3), np.uint8)
+    rgb[:, 400:] = 255
+    for z in (0.8, 3.0):
+        out = register_rgb(rgb, np.full((480, 640), z, np.float32))
+        r, cx = REGISTRATION, 319.5
+        expect = (400 - 0.5 - cx - r["dx"] - r["parallax_px_m"] / z) / r["scale"] + cx  # where the blend is 50 %
+        row = out[240, :, 0].astype(np.float32)
+        crossing = np.flatnonzero(row >= 128)[0]
+        assert abs(crossing - expect) <= 1.0, (z, crossing, expect)
+
+
 def test_graspnet(real):
     src = open_source(f"graspnet:{real / 'realsense_d435'}?{FAST}")
     assert len(src) == 1

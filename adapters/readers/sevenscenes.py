@@ -7,13 +7,21 @@ The depth is the dense gt; there is no sparse input (the `sparse=` sampler, defa
 Intrinsics (decision): never guessed silently. `?fx=&fy=&cx=&cy=` if given, else `camera-intrinsics.txt`
 (a 3×3 matrix, in the folder or its parent, as tsdf-fusion ships it), else an error that names the published
 7-Scenes depth-camera values to pass (`?fx=585&fy=585&cx=320&cy=240`). Those are the DEPTH camera's
-intrinsics: 7-Scenes RGB is not registered to depth (offset by a few pixels), noted in meta["note"].
+intrinsics: 7-Scenes RGB is not registered to depth, noted in meta["note"].
+
+Registration (`?register=1`): the colour image is warped into the depth camera, so that image edges fall on depth
+edges, which an image-guided network must learn from. 7-Scenes publishes no colour calibration; the model below
+was fitted on the redkitchen frames 0:500:20 (normalised correlation of image-gradient and log-depth-gradient
+magnitudes, grid search): the colour camera sees the scene 0.905× as large (f ≈ 529 vs 585 px), shifted by
+(−2, −1) px, with a parallax of −10 px·m / Z (a baseline of about 2 cm), at 640×480. Edge agreement rises from
+0.273 (as recorded) to 0.375. Without it the colour image is off by up to 30 px at the borders.
 """
 from __future__ import annotations
 
 import re
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from ..source import SourceError, SourceURI
@@ -23,11 +31,19 @@ from .common import K_QUERY_KEYS, K_from_query, ListedSource, check_K, check_que
 MM_PER_M = 1000.0
 _COLOR_RE = re.compile(r"^frame-(\d+)\.color\.(png|jpg|jpeg)$", re.IGNORECASE)
 NOTE = "7-Scenes RGB is not registered to depth (offset of a few pixels); K is the depth camera's"
+REGISTERED_NOTE = "7-Scenes RGB warped into the depth camera (fitted model, see adapters/readers/sevenscenes.py)"
+# colour pixel = scale·(depth pixel − centre) + centre + shift + parallax / Z, at 640×480 (fitted, see above)
+REGISTRATION = {"scale": 0.905, "dx": -2.0, "dy": -1.0, "parallax_px_m": -10.0}
 
 
 class SevenScenesSource(ListedSource):
     def __init__(self, uri: SourceURI):
-        check_query(uri, K_QUERY_KEYS)
+        check_query(uri, K_QUERY_KEYS + ("register",))
+        flag = uri.query.get("register", "0").lower()
+        if flag not in ("0", "1", "true", "false", "yes", "no"):
+            raise SourceError(f"{uri.raw}: register={flag!r}: expected 1 (warp the colour image into the depth "
+                              "camera) or 0 (as recorded)")
+        self.register = flag in ("1", "true", "yes")
         self.folder = require_dir(uri.path, uri, "7-Scenes sequence folder")
         colors: dict[int, Path] = {}
         depth_names: set[str] = set()
@@ -65,12 +81,30 @@ class SevenScenesSource(ListedSource):
         rgb = read_rgb(color)
         depth = read_depth(depth_path, MM_PER_M, invalid=(0, 65535))
         check_same_size(rgb, depth, color, depth_path)
-        meta = {"frame": n, "rgb_file": color.name, "depth_file": depth_path.name, "note": NOTE}
+        if self.register:
+            rgb = register_rgb(rgb, depth)
+        meta = {"frame": n, "rgb_file": color.name, "depth_file": depth_path.name,
+                "note": REGISTERED_NOTE if self.register else NOTE}
         if pose_path.is_file():
             pose = load_matrix(pose_path, (4, 4), self.uri, "pose file", finite=False)
             if np.isfinite(pose).all():  # tracking-lost frames carry inf poses: keep the images, drop the pose
                 meta["pose"] = pose
         return self.make_frame(i, rgb, None, depth, self.K.copy(), n / 30.0, meta)
+
+
+def register_rgb(rgb: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """The colour image resampled at the depth camera's pixels (REGISTRATION; holes in the depth use the median
+    valid depth for their parallax). rgb and depth share one size; the model's pixels scale with the width."""
+    h, w = depth.shape
+    k = w / 640.0
+    r = REGISTRATION
+    valid = depth > 0
+    z = np.where(valid, depth, np.median(depth[valid]) if valid.any() else 1.0).astype(np.float32)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
+    map_x = r["scale"] * (xx - cx) + cx + k * r["dx"] + k * r["parallax_px_m"] / z
+    map_y = r["scale"] * (yy - cy) + cy + k * r["dy"]
+    return cv2.remap(rgb, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
 def open_source(uri: SourceURI) -> SevenScenesSource:
