@@ -22,7 +22,7 @@ from .archs import build_network
 from .losses import loss_proxy, supervised_loss
 from .model import ContractNet, ModelConfig, save_model, to_tensors
 from .proxy import ProxyHeads
-from .train_augment import SparseAugment, photometric
+from .train_augment import SparseAugment, misregister, photometric
 
 REPO = Path(__file__).resolve().parents[1]
 REAL_DATA = Path(os.environ.get("PROXYTTA_REAL_DATA", REPO.parent / "shared" / "data" / "real"))
@@ -51,6 +51,7 @@ class TrainPreset:
     seed: int = 0
     augment: bool = False  # photometric + per-sample sparse density/pattern augmentation (SparseAugment)
     init: str | None = None  # a model folder (relative to the repository) whose matching weights start stage 0
+    misalign: float = 0.0  # > 0: colour shifted up to this many px against depth, sometimes blurred (misregister)
 
 
 # the real target streams (tum_fr1_rpy_late, tum_fr1_desk, NYU) are never trained on
@@ -217,9 +218,11 @@ class FrameBank:
         return len(self.rgb)
 
     def batch(self, rng: np.random.Generator, n: int, crop: tuple[int, int] | None, drop: float = 0.3,
-              sparse_aug: "SparseAugment | None" = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+              sparse_aug: "SparseAugment | None" = None, misalign: float = 0.0
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """A random batch of (optionally cropped, flipped) frames. Without `sparse_aug` the stored sparse map loses
-        a random share (up to `drop`) of its points; with it, each sample gets its own density and pattern."""
+        a random share (up to `drop`) of its points; with it, each sample gets its own density and pattern.
+        `misalign` > 0 shifts (and sometimes blurs) each colour image against its depth (misregister)."""
         idx = rng.integers(0, len(self), n)
         rgbs, sps, gts = [], [], []
         for i in idx:
@@ -232,9 +235,11 @@ class FrameBank:
             if rng.random() < 0.5:
                 rgb, sp, gt = rgb[:, ::-1], sp[:, ::-1], gt[:, ::-1]
             if sparse_aug is not None:
-                sp = sparse_aug(rgb, gt, rng)
+                sp = sparse_aug(rgb, gt, rng)  # the sensor's points come from the true image, before misalignment
             else:
                 sp = sp * (rng.random(sp.shape) >= rng.uniform(0, drop))  # density augmentation
+            if misalign > 0:
+                rgb = misregister(rgb, rng, misalign)
             rgbs.append(rgb)
             sps.append(sp)
             gts.append(gt)
@@ -347,7 +352,8 @@ def train(preset: TrainPreset, out: str | Path, progress: bool = True) -> dict[s
     gen = torch.Generator().manual_seed(preset.seed)
 
     def supervised_step(_: int) -> torch.Tensor:
-        rgb, sp, gt = train_bank.batch(rng, preset.batch, preset.crop, sparse_aug=sparse_aug)
+        rgb, sp, gt = train_bank.batch(rng, preset.batch, preset.crop, sparse_aug=sparse_aug,
+                                       misalign=preset.misalign)
         if preset.augment:
             rgb = photometric(rgb, gen)
         return supervised_loss(model(rgb, sp), gt)
@@ -390,7 +396,8 @@ def train(preset: TrainPreset, out: str | Path, progress: bool = True) -> dict[s
         if k > 0:
             heads.update_target()  # the EMA follows the previous optimiser step
         heads.train()
-        rgb, sp, _gt = train_bank.batch(rng, preset.batch, preset.crop, sparse_aug=sparse_aug)
+        rgb, sp, _gt = train_bank.batch(rng, preset.batch, preset.crop, sparse_aug=sparse_aug,
+                                       misalign=preset.misalign)
         with torch.no_grad():
             f = model.encode(rgb, sp)
             e = model.proxy_feature(model.adapt(f.image), f)

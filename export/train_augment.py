@@ -104,3 +104,24 @@ def photometric(rgb: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
     x = x.clamp(0, 1) ** u(0.7, 1.5, 1)
     noise = torch.randn(x.shape, generator=gen) * u(0.0, 0.03, 1) * (torch.rand(b, 1, 1, 1, generator=gen) < 0.4)
     return (x + noise).clamp(0, 1)
+
+
+def misregister(rgb: np.ndarray, rng: np.random.Generator, max_shift: float, blur_p: float = 0.3) -> np.ndarray:
+    """The colour image as a real RGB-D rig delivers it: shifted by up to `max_shift` px against its depth (a
+    registration or a shutter-sync error: the fast-rotating TUM fr1/rpy frames are off by ~3 px at 240×320) and,
+    with probability `blur_p`, motion-blurred along a random direction (3–9 px). Teaches the network to use image
+    edges without trusting their exact pixel."""
+    import cv2
+
+    h, w = rgb.shape[:2]
+    dx, dy = rng.uniform(-max_shift, max_shift, 2)
+    out = cv2.warpAffine(np.ascontiguousarray(rgb), np.float32([[1, 0, dx], [0, 1, dy]]), (w, h),
+                         flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    if rng.random() < blur_p:
+        n = int(rng.integers(3, 10))
+        kernel = np.zeros((n, n), np.float32)
+        kernel[n // 2, :] = 1.0 / n
+        rot = cv2.getRotationMatrix2D(((n - 1) / 2, (n - 1) / 2), float(rng.uniform(0, 180)), 1.0)
+        kernel = cv2.warpAffine(kernel, rot, (n, n))
+        out = cv2.filter2D(out, -1, kernel / max(kernel.sum(), 1e-6), borderType=cv2.BORDER_REPLICATE)
+    return out

@@ -20,3 +20,23 @@ def test_tiny_training_run_lowers_loss_and_resumes(tmp_path):
     train(preset, tmp_path / "m", progress=False)
     log2 = (tmp_path / "m" / "train_log.jsonl").read_text().splitlines()
     assert len(log2) == len(log)
+
+
+def test_misregister_shifts_within_bound_and_blurs():
+    import numpy as np
+
+    from proxytta_edge.export.train_augment import misregister
+
+    rgb = np.zeros((40, 60, 3), np.uint8)
+    rgb[:, 30:] = 255
+    edges = []
+    for seed in range(20):
+        out = misregister(rgb, np.random.default_rng(seed), max_shift=3.0, blur_p=0.0)
+        assert out.shape == rgb.shape and out.dtype == np.uint8
+        edges.append(np.flatnonzero(out[20, :, 0] >= 128)[0])  # where the step crosses half height
+    assert max(abs(e - 30) for e in edges) <= 3 and len(set(edges)) > 2  # shifted, by different amounts, ≤ 3 px
+    sharp = np.abs(np.diff(rgb[20, :, 0].astype(int))).max()
+    blurred = misregister(rgb, np.random.default_rng(0), max_shift=0.0, blur_p=1.0)
+    assert np.abs(np.diff(blurred[20, :, 0].astype(int))).max() < sharp  # motion blur spreads the edge
+    np.testing.assert_array_equal(misregister(rgb, np.random.default_rng(5), 3.0),
+                                  misregister(rgb, np.random.default_rng(5), 3.0))  # reproducible from the seed
