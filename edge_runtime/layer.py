@@ -27,3 +27,20 @@ def make_adaptation_layer(kind: str, channels: int) -> nn.Module:
     if kind == "2layers":
         return ResidualAdapter(channels)
     raise ValueError(f"unknown adaptation layer '{kind}' (conv or 2layers)")
+
+
+@torch.no_grad()
+def init_identity(layer: nn.Module) -> nn.Module:
+    """Make m_φ the identity (a Dirac conv; a residual body whose last BatchNorm scale is zero), so that inserting it
+    leaves the pretrained network's output unchanged and its supervised initialisation (stage a) starts from the
+    backbone's accuracy instead of a random feature map."""
+    if isinstance(layer, nn.Conv2d):
+        nn.init.dirac_(layer.weight)
+        if layer.bias is not None:
+            nn.init.zeros_(layer.bias)
+    elif isinstance(layer, ResidualAdapter):
+        nn.init.zeros_(layer.body[-1].weight)
+        nn.init.zeros_(layer.body[-1].bias)
+    else:
+        raise ValueError(f"no identity form for an adaptation layer of type {type(layer).__name__}")
+    return layer

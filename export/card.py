@@ -114,7 +114,9 @@ def write_card(out_dir: Path, command: str, summary: dict[str, Any], figures: di
              f"stage a {pre['stage_a']['epochs']}×{pre['stage_a']['steps_per_epoch']}, "
              f"stage b {pre['stage_b']['epochs']}×{pre['stage_b']['steps_per_epoch']}, batch {pre['batch']}, "
              f"crops {pre['crop']}, augmentation {'on' if pre.get('augment') else 'off'}"
-             f"{' (photometric; sparse density 0.05–1 % per sample, harris / uniform / lines / holes)' if pre.get('augment') else ''}.",
+             f"{' (photometric; sparse density 0.05–1 % per sample, harris / uniform / lines / holes)' if pre.get('augment') else ''}"
+             f"{'; colour misaligned up to %g px against depth, a third motion-blurred' % pre['misalign'] if pre.get('misalign') else ''}"
+             f"; m_φ initialised {'as the identity' if pre.get('adapter_init') == 'identity' else 'Kaiming (the official code)'} before stage a.",
              "", "## Data", ""]
     for uri in summary["sources_used"]:
         scheme = uri.split(":", 1)[0]

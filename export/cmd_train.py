@@ -9,13 +9,16 @@ import sys
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default="default", help="training preset: default (the shipped models/default: "
                    "EdgeDC, synthetic + 7-Scenes, 240×320), guided (EdgeDC with image-guided propagation and "
-                   "augmentation), camera (guided, warm-started from models/default), camera-reg (camera on registered 7-Scenes colour), camera-reg-cont (models/camera trained on, on registered colour), smoke (the guided recipe in minutes), msgchn, sim2real (synthetic only) or tiny "
+                   "augmentation), camera (guided, warm-started from models/default), camera-reg (camera on registered 7-Scenes colour), camera-reg-cont (models/camera trained on, on registered colour), camera-reg-robust (camera-reg-cont with colour misaligned and blurred per sample), smoke (the guided recipe in minutes), msgchn, sim2real (synthetic only) or tiny "
                    "(seconds)")
     p.add_argument("--out", required=True, help="model folder to write (weights, config, card, log, checkpoints)")
     p.add_argument("--arch", default=None, help="the network to train: edgedc, msgchn or package.module:Class "
                    "(default: the preset's); its config.json records it")
     p.add_argument("--seed", type=int, default=None, help="override the preset's seed")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
+    p.add_argument("--adapter-init", choices=("kaiming", "identity"), default=None,
+                   help="how m_φ starts stage a (default: the preset's): kaiming (the official code) or identity "
+                   "(stage a starts at the backbone's accuracy)")
     p.add_argument("--no-card", action="store_true", help="skip the model-card measurements")
 
 
@@ -30,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    preset = get_preset(args.preset, seed=args.seed)
+    preset = get_preset(args.preset, seed=args.seed, adapter_init=args.adapter_init)
     if args.arch:
         preset.model = {**preset.model, "arch": args.arch}
     summary = train(preset, args.out)

@@ -16,6 +16,7 @@ import torch
 
 from proxytta_edge.adapters.errors import KitError
 from proxytta_edge.edge_runtime.metrics import depth_metrics, mean_metrics
+from proxytta_edge.edge_runtime.layer import init_identity
 from proxytta_edge.edge_runtime.statefile import load_optimizer_tensors, load_state, optimizer_tensors, save_state
 
 from .archs import build_network
@@ -52,6 +53,9 @@ class TrainPreset:
     augment: bool = False  # photometric + per-sample sparse density/pattern augmentation (SparseAugment)
     init: str | None = None  # a model folder (relative to the repository) whose matching weights start stage 0
     misalign: float = 0.0  # > 0: colour shifted up to this many px against depth, sometimes blurred (misregister)
+    # how m_φ starts stage a: "kaiming" (the official code: a random conv, which stage a's 150 steps never fully
+    # recover: +3.5 to +10.7 % validation MAE over stage 0 in every model trained so far) or "identity"
+    adapter_init: str = "kaiming"
 
 
 # the real target streams (tum_fr1_rpy_late, tum_fr1_desk, NYU) are never trained on
@@ -110,7 +114,13 @@ PRESETS: dict[str, TrainPreset] = {
     "camera-reg-cont": TrainPreset("camera-reg-cont", train=REGISTERED_TRAIN, val=REGISTERED_VAL, batch=8,
                                    stage0=StageConfig(10, 250, 1e-3), stage_a=StageConfig(1, 150, 1e-3),
                                    stage_b=StageConfig(2, 150, 1e-3), model=GUIDED, augment=True,
-                                   init="models/camera"),
+                                   init="models/camera", adapter_init="identity"),
+    # camera-reg-cont with each colour image shifted up to 2 px against its depth and a third of them motion-blurred
+    # (what fast-moving real rigs deliver: TUM fr1/rpy is blurred and off by a few px)
+    "camera-reg-robust": TrainPreset("camera-reg-robust", train=REGISTERED_TRAIN, val=REGISTERED_VAL, batch=8,
+                                     stage0=StageConfig(10, 250, 1e-3), stage_a=StageConfig(1, 150, 1e-3),
+                                     stage_b=StageConfig(2, 150, 1e-3), model=GUIDED, augment=True,
+                                     init="models/camera", misalign=2.0, adapter_init="identity"),
     # for tests and smoke runs: seconds, not minutes
     "tiny": TrainPreset(
         "tiny", size=(48, 64), crop=None, batch=4,
@@ -371,6 +381,10 @@ def train(preset: TrainPreset, out: str | Path, progress: bool = True) -> dict[s
     backbone = [p for p in model.parameters()]
     Stage("0", out, preset.stage0, log).run({"model": model}, backbone, supervised_step, validate, preset.seed)
     model.adapter = real_adapter
+    if preset.adapter_init == "identity":
+        init_identity(model.adapter)  # stage a starts at stage 0's accuracy (a resumed stage a loads over this)
+    elif preset.adapter_init != "kaiming":
+        raise KitError(f"preset {preset.name}: adapter_init '{preset.adapter_init}' is not kaiming or identity")
 
     # stage a: only m_φ, the rest frozen (BatchNorm in eval mode)
     model.eval()

@@ -10,6 +10,7 @@ import pytest
 
 from proxytta_edge.adapters import SourceError, open_source
 from proxytta_edge.adapters.readers.kitti import project_scan, split_holdout
+from proxytta_edge.adapters.readers.sevenscenes import edge_agreement
 from proxytta_edge.adapters.readers.tum import associate
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
@@ -155,26 +156,13 @@ def test_sevenscenes_invalid_values_and_intrinsics(real, tmp_path):
         open_source(f"7scenes:{tmp_path}")
 
 
-def _edge_agreement(rgb: np.ndarray, depth: np.ndarray) -> float:
-    """Normalised correlation of image-gradient and log-depth-gradient magnitudes (the registration's fit score)."""
-    g = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
-    gi = cv2.GaussianBlur(np.hypot(cv2.Sobel(g, cv2.CV_32F, 1, 0), cv2.Sobel(g, cv2.CV_32F, 0, 1)), (0, 0), 1)
-    v = depth > 0
-    ld = np.log(np.where(v, depth, 1)).astype(np.float32)
-    gd = np.hypot(cv2.Sobel(ld, cv2.CV_32F, 1, 0), cv2.Sobel(ld, cv2.CV_32F, 0, 1))
-    inner = cv2.erode(v.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
-    gd = cv2.GaussianBlur(np.minimum(np.where(inner, gd, 0), 1.0), (0, 0), 1)
-    a, b = gd[20:-20, 20:-20], gi[20:-20, 20:-20]
-    return float((a * b).sum() / np.sqrt((a * a).sum() * (b * b).sum()))
-
-
 def test_sevenscenes_registration_aligns_colour_with_depth(real):
     """Frames the model was not fitted on (it used 0:500:20): image edges meet depth edges far better."""
     uri = f"7scenes:{real / 'sevenscenes_redkitchen'}?frames=5:500:50&size=240x320&{FAST}"
     raw, reg = open_source(uri), open_source(uri + "&register=1")
-    before = np.mean([_edge_agreement(f.rgb, f.gt) for f in raw])
+    before = np.mean([edge_agreement(f.rgb, f.gt) for f in raw])
     after_frames = list(reg)
-    after = np.mean([_edge_agreement(f.rgb, f.gt) for f in after_frames])
+    after = np.mean([edge_agreement(f.rgb, f.gt) for f in after_frames])
     assert after > before + 0.07, (before, after)  # measured 0.316 → 0.427 on frames 5:500:25
     np.testing.assert_array_equal(after_frames[0].gt, raw[0].gt)  # the depth is untouched
     assert "warped into the depth camera" in after_frames[0].meta["note"]

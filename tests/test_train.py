@@ -40,3 +40,29 @@ def test_misregister_shifts_within_bound_and_blurs():
     assert np.abs(np.diff(blurred[20, :, 0].astype(int))).max() < sharp  # motion blur spreads the edge
     np.testing.assert_array_equal(misregister(rgb, np.random.default_rng(5), 3.0),
                                   misregister(rgb, np.random.default_rng(5), 3.0))  # reproducible from the seed
+
+
+def test_identity_adapter_leaves_the_network_unchanged():
+    """m_φ started as the identity: the network with it inserted predicts what the pretrained one did (conv and
+    residual forms), so stage a begins at stage 0's accuracy."""
+    import torch
+
+    from proxytta_edge.edge_runtime.layer import init_identity, make_adaptation_layer
+    from proxytta_edge.export.model import EdgeDC, ModelConfig
+
+    torch.manual_seed(0)
+    for kind in ("conv", "2layers"):
+        net = EdgeDC(ModelConfig(width=8, adapter=kind)).eval()
+        rgb, sparse = torch.rand(1, 3, 32, 48), torch.rand(1, 1, 32, 48) * (torch.rand(1, 1, 32, 48) < 0.05) * 4
+        feats = net.encode(rgb, sparse)
+        bypassed = net.decode(feats.image, feats)[0]
+        assert not torch.allclose(net.decode(net.adapt(feats.image), feats)[0], bypassed)  # the random init differs
+        init_identity(net.adapter)
+        torch.testing.assert_close(net.decode(net.adapt(feats.image), feats)[0], bypassed, rtol=1e-5, atol=1e-6)
+    try:
+        init_identity(torch.nn.Linear(2, 2))
+    except ValueError as exc:
+        assert "no identity form" in str(exc)
+    else:
+        raise AssertionError("a layer without an identity form was accepted")
+    assert make_adaptation_layer("conv", 4).weight.abs().sum() > 0

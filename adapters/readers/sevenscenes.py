@@ -107,5 +107,20 @@ def register_rgb(rgb: np.ndarray, depth: np.ndarray) -> np.ndarray:
     return cv2.remap(rgb, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
+def edge_agreement(rgb: np.ndarray, depth: np.ndarray, border: int = 20) -> float:
+    """How well a colour image's edges fall on its depth's edges: the normalised correlation of the image-gradient
+    and the (clipped) log-depth-gradient magnitudes, both lightly blurred, inside a border (what REGISTRATION was
+    fitted by; 1 = the same map, ~0.3 for 7-Scenes as recorded). `tools/edge_agreement.py URI...` prints it."""
+    g = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    gi = cv2.GaussianBlur(np.hypot(cv2.Sobel(g, cv2.CV_32F, 1, 0), cv2.Sobel(g, cv2.CV_32F, 0, 1)), (0, 0), 1)
+    v = depth > 0
+    ld = np.log(np.where(v, depth, 1)).astype(np.float32)
+    gd = np.hypot(cv2.Sobel(ld, cv2.CV_32F, 1, 0), cv2.Sobel(ld, cv2.CV_32F, 0, 1))
+    inner = cv2.erode(v.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0  # no edges from holes in the depth
+    gd = cv2.GaussianBlur(np.minimum(np.where(inner, gd, 0), 1.0), (0, 0), 1)
+    a, b = gd[border:-border, border:-border], gi[border:-border, border:-border]
+    return float((a * b).sum() / np.sqrt((a * a).sum() * (b * b).sum() + 1e-12))
+
+
 def open_source(uri: SourceURI) -> SevenScenesSource:
     return SevenScenesSource(uri)
