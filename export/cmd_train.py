@@ -9,7 +9,10 @@ import sys
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default="default", help="training preset: default (the shipped models/default: "
                    "EdgeDC, synthetic + 7-Scenes, 240×320), guided (EdgeDC with image-guided propagation and "
-                   "augmentation), camera (guided, warm-started from models/default), camera-reg (camera on registered 7-Scenes colour), camera-reg-cont (models/camera trained on, on registered colour), camera-reg-robust (camera-reg-cont with colour misaligned and blurred per sample), smoke (the guided recipe in minutes), msgchn, sim2real (synthetic only) or tiny "
+                   "augmentation), camera (guided, warm-started from models/default), camera-reg (camera on "
+                   "registered 7-Scenes colour), camera-reg-cont (models/camera trained on, on registered colour, "
+                   "m_φ from the identity), camera-reg-robust (camera-reg-cont with colour misaligned and blurred "
+                   "per sample), smoke (the guided recipe in minutes), msgchn, sim2real (synthetic only) or tiny "
                    "(seconds)")
     p.add_argument("--out", required=True, help="model folder to write (weights, config, card, log, checkpoints)")
     p.add_argument("--arch", default=None, help="the network to train: edgedc, msgchn or package.module:Class "

@@ -110,7 +110,7 @@ PRESETS: dict[str, TrainPreset] = {
     "camera-reg": TrainPreset("camera-reg", train=REGISTERED_TRAIN, val=REGISTERED_VAL, batch=8,
                               stage0=StageConfig(10, 250, 1e-3), stage_a=StageConfig(1, 150, 1e-3),
                               stage_b=StageConfig(2, 150, 1e-3), model=GUIDED, augment=True, init="models/default"),
-    # models/camera trained on: the same steps again on registered colour
+    # models/camera trained on: the same steps again on registered colour, m_φ starting as the identity
     "camera-reg-cont": TrainPreset("camera-reg-cont", train=REGISTERED_TRAIN, val=REGISTERED_VAL, batch=8,
                                    stage0=StageConfig(10, 250, 1e-3), stage_a=StageConfig(1, 150, 1e-3),
                                    stage_b=StageConfig(2, 150, 1e-3), model=GUIDED, augment=True,
