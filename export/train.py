@@ -67,9 +67,13 @@ SOURCE_TRAIN = [f"synthetic:indoor?frames=1600&seed=1&size=240x320&{_H1}",
 SOURCE_VAL = ["synthetic:indoor?frames=24&seed=99&size=240x320&sparse=harris",
               "7scenes:{real}/sevenscenes_redkitchen?frames=460:500:4&size=240x320&sparse=harris"]
 GUIDED = {"propagation": 6}
-# the same sources with 7-Scenes' colour image warped into its depth camera (adapters/readers/sevenscenes.py)
-REGISTERED_TRAIN = [u.replace("&size=", "&register=1&size=") if u.startswith("7scenes:") else u for u in SOURCE_TRAIN]
-REGISTERED_VAL = [u.replace("&size=", "&register=1&size=") if u.startswith("7scenes:") else u for u in SOURCE_VAL]
+ADAPTER_INITS = ("kaiming", "identity")
+
+
+def registered(uris: list[str]) -> list[str]:
+    """The same sources with 7-Scenes' colour image warped into its depth camera (adapters/readers/sevenscenes.py)."""
+    return [u.replace("&size=", "&register=1&size=") if u.startswith("7scenes:") else u for u in uris]
+
 
 PRESETS: dict[str, TrainPreset] = {
     # the recipe of the shipped models/default: plain EdgeDC, harris 0.5 % with density dropout, no photometric
@@ -106,21 +110,6 @@ PRESETS: dict[str, TrainPreset] = {
                           val=SOURCE_VAL, batch=8, stage0=StageConfig(10, 250, 1e-3),
                           stage_a=StageConfig(1, 150, 1e-3), stage_b=StageConfig(2, 150, 1e-3), model=GUIDED,
                           augment=True, init="models/default"),
-    # the camera recipe on registered 7-Scenes colour: does an image aligned with its depth teach the network to use it?
-    "camera-reg": TrainPreset("camera-reg", train=REGISTERED_TRAIN, val=REGISTERED_VAL, batch=8,
-                              stage0=StageConfig(10, 250, 1e-3), stage_a=StageConfig(1, 150, 1e-3),
-                              stage_b=StageConfig(2, 150, 1e-3), model=GUIDED, augment=True, init="models/default"),
-    # models/camera trained on: the same steps again on registered colour, m_φ starting as the identity
-    "camera-reg-cont": TrainPreset("camera-reg-cont", train=REGISTERED_TRAIN, val=REGISTERED_VAL, batch=8,
-                                   stage0=StageConfig(10, 250, 1e-3), stage_a=StageConfig(1, 150, 1e-3),
-                                   stage_b=StageConfig(2, 150, 1e-3), model=GUIDED, augment=True,
-                                   init="models/camera", adapter_init="identity"),
-    # camera-reg-cont with each colour image shifted up to 2 px against its depth and a third of them motion-blurred
-    # (what fast-moving real rigs deliver: TUM fr1/rpy is blurred and off by a few px)
-    "camera-reg-robust": TrainPreset("camera-reg-robust", train=REGISTERED_TRAIN, val=REGISTERED_VAL, batch=8,
-                                     stage0=StageConfig(10, 250, 1e-3), stage_a=StageConfig(1, 150, 1e-3),
-                                     stage_b=StageConfig(2, 150, 1e-3), model=GUIDED, augment=True,
-                                     init="models/camera", misalign=2.0, adapter_init="identity"),
     # for tests and smoke runs: seconds, not minutes
     "tiny": TrainPreset(
         "tiny", size=(48, 64), crop=None, batch=4,
@@ -130,6 +119,17 @@ PRESETS: dict[str, TrainPreset] = {
         model={"width": 8, "proxy_hidden": 32, "proxy_out": 32},
     ),
 }
+
+
+# the camera recipe on registered 7-Scenes colour: does an image aligned with its depth teach the network to use it?
+PRESETS["camera-reg"] = replace(PRESETS["camera"], name="camera-reg", train=registered(SOURCE_TRAIN),
+                                val=registered(SOURCE_VAL))
+# models/camera trained on: the same steps again on registered colour, m_φ starting as the identity
+PRESETS["camera-reg-cont"] = replace(PRESETS["camera-reg"], name="camera-reg-cont", init="models/camera",
+                                     adapter_init="identity")
+# camera-reg-cont with each colour image shifted up to 2 px against its depth and a third of them motion-blurred
+# (what fast-moving real rigs deliver: TUM fr1/rpy is blurred and off by a few px)
+PRESETS["camera-reg-robust"] = replace(PRESETS["camera-reg-cont"], name="camera-reg-robust", misalign=2.0)
 
 
 def resolve_uri(uri: str) -> str | None:
@@ -337,6 +337,8 @@ def warm_start(model: torch.nn.Module, model_dir: Path) -> int:
 
 def train(preset: TrainPreset, out: str | Path, progress: bool = True) -> dict[str, Any]:
     """Run stages 0, a, b; write the model folder; return the figures for the model card."""
+    if preset.adapter_init not in ADAPTER_INITS:  # before an hour of stage 0, not after it
+        raise KitError(f"preset {preset.name}: adapter_init '{preset.adapter_init}' is not one of {ADAPTER_INITS}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(preset.seed)
@@ -383,8 +385,6 @@ def train(preset: TrainPreset, out: str | Path, progress: bool = True) -> dict[s
     model.adapter = real_adapter
     if preset.adapter_init == "identity":
         init_identity(model.adapter)  # stage a starts at stage 0's accuracy (a resumed stage a loads over this)
-    elif preset.adapter_init != "kaiming":
-        raise KitError(f"preset {preset.name}: adapter_init '{preset.adapter_init}' is not kaiming or identity")
 
     # stage a: only m_φ, the rest frozen (BatchNorm in eval mode)
     model.eval()

@@ -1,6 +1,10 @@
 """Source-domain stages: a short run lowers the loss, writes safetensors + JSON, and resumes."""
 import json
 
+import pytest
+
+from proxytta_edge.adapters.errors import KitError
+
 from proxytta_edge.export.model import load_model
 from proxytta_edge.export.train import get_preset, train
 
@@ -47,7 +51,7 @@ def test_identity_adapter_leaves_the_network_unchanged():
     residual forms), so stage a begins at stage 0's accuracy."""
     import torch
 
-    from proxytta_edge.edge_runtime.layer import init_identity, make_adaptation_layer
+    from proxytta_edge.edge_runtime.layer import init_identity
     from proxytta_edge.export.model import EdgeDC, ModelConfig
 
     torch.manual_seed(0)
@@ -59,10 +63,11 @@ def test_identity_adapter_leaves_the_network_unchanged():
         assert not torch.allclose(net.decode(net.adapt(feats.image), feats)[0], bypassed)  # the random init differs
         init_identity(net.adapter)
         torch.testing.assert_close(net.decode(net.adapt(feats.image), feats)[0], bypassed, rtol=1e-5, atol=1e-6)
-    try:
+    with pytest.raises(ValueError, match="no identity form"):
         init_identity(torch.nn.Linear(2, 2))
-    except ValueError as exc:
-        assert "no identity form" in str(exc)
-    else:
-        raise AssertionError("a layer without an identity form was accepted")
-    assert make_adaptation_layer("conv", 4).weight.abs().sum() > 0
+
+
+def test_unknown_adapter_init_is_refused_before_training(tmp_path):
+    with pytest.raises(KitError, match="adapter_init 'zeros' is not one of"):
+        train(get_preset("tiny", adapter_init="zeros"), tmp_path / "m", progress=False)
+    assert not (tmp_path / "m" / "train_log.jsonl").exists()  # nothing trained

@@ -13,8 +13,9 @@ Registration (`?register=1`): the colour image is warped into the depth camera, 
 edges, which an image-guided network must learn from. 7-Scenes publishes no colour calibration; the model below
 was fitted on the redkitchen frames 0:500:20 (normalised correlation of image-gradient and log-depth-gradient
 magnitudes, grid search): the colour camera sees the scene 0.905× as large (f ≈ 529 vs 585 px), shifted by
-(−2, −1) px, with a parallax of −10 px·m / Z (a baseline of about 2 cm), at 640×480. Edge agreement rises from
-0.273 (as recorded) to 0.375. Without it the colour image is off by up to 30 px at the borders.
+(−2, −1) px, with a parallax of −10 px·m / Z (a baseline of about 2 cm), at 640×480. Without it the colour image is
+off by up to 30 px at the borders. `edge_agreement` on frames 5:500:25 (not fitted on) at 240×320: 0.316 as recorded,
+0.427 registered (TUM fr1/desk, registered by its driver: 0.412).
 """
 from __future__ import annotations
 
