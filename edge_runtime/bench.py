@@ -17,8 +17,9 @@ from typing import Any
 
 import numpy as np
 
-# ops that only move or reinterpret a weight on its way to a Conv (`export.ort_forms.ort_friendly` writes them)
-_LAYOUT_OPS = ("Reshape", "Transpose", "Gather", "Pad", "Identity", "Cast", "DequantizeLinear")
+# ops that only move, reinterpret or scale a weight on its way to a Conv (`export.ort_forms.ort_friendly` writes
+# them; a per-channel scale keeps its non-zero entries)
+_LAYOUT_OPS = ("Reshape", "Transpose", "Gather", "Pad", "Identity", "Cast", "DequantizeLinear", "Mul")
 
 
 def graph_macs(path: str | Path) -> int:
@@ -49,6 +50,10 @@ def graph_macs(path: str | Path) -> int:
             return None
         return int(np.count_nonzero(numpy_helper.to_array(inits[name])))
 
+    def moves_only(node: Any) -> bool:
+        w = inits.get(node.input[1])
+        return w is not None and is_pixel_shuffle(numpy_helper.to_array(w))
+
     total = 0
     for node in g.node:
         if node.op_type in ("Conv", "ConvTranspose"):
@@ -60,6 +65,8 @@ def graph_macs(path: str | Path) -> int:
                 continue
             if node.op_type == "Conv" and w[1:] == [1, 1, 1] and _attr(node, "group") == w[0]:
                 continue  # a depthwise 1×1 conv is a per-channel scale (ort_forms' ReLU masks), not MAC work
+            if moves_only(node):
+                continue  # a one-hot weight (ort_forms' DepthToSpace as a ConvTranspose): a data move
             n_pos = positions[0] * int(np.prod(positions[2:]))
             nnz = weight_nonzeros(node.input[1])
             if nnz is None:  # a weight computed at run time: the dense count
@@ -82,6 +89,12 @@ def graph_macs(path: str | Path) -> int:
                 n = b[-1] if len(b) > 1 else 1
                 total += int(np.prod(batch)) * m * a[-1] * n
     return total
+
+
+def is_pixel_shuffle(w: np.ndarray) -> bool:
+    """A Conv / ConvTranspose weight that only moves values (each row of axis 0: a single 1, else zeros)."""
+    flat = w.reshape(w.shape[0], -1)
+    return bool(np.all((flat == 0) | (flat == 1)) and np.all(np.count_nonzero(flat, axis=1) == 1))
 
 
 def _attr(node: Any, name: str) -> int:
@@ -176,11 +189,12 @@ def _worker(argv: list[str]) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    from .bundle import load_bundle
+    from .bundle import load_bundle, use_shared_thread_pool
     from .engine import Engine
     from .methods import get_method, methods_from_manifest
 
     import_ms = (time.perf_counter() - t0) * 1000
+    pooled = use_shared_thread_pool(args.threads)  # as the device-side commands run
     given = load_frames(args.frames_file) if args.frames_file else []
     t1 = time.perf_counter()
     bundle = load_bundle(args.bundle)
@@ -192,7 +206,7 @@ def _worker(argv: list[str]) -> int:
     totals = [engine.process(*frames[i % len(frames)]).timings_ms["total"] for i in range(1, max(1, args.frames))]
     mods = sys.modules
     print(json.dumps({
-        "method": args.method, "peak_rss_mb": peak_rss_mb(), "import_ms": import_ms, "startup_ms": startup_ms,
+        "method": args.method, "ort_thread_pool": "shared" if pooled else "per session", "peak_rss_mb": peak_rss_mb(), "import_ms": import_ms, "startup_ms": startup_ms,
         "frame_ms": float(np.median(totals)) if totals else None,
         "export_imported": any(m == "proxytta_edge.export" or m.startswith("proxytta_edge.export.") for m in mods),
         "torch_onnx_imported": "torch.onnx" in mods or "onnxscript" in mods,

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -106,6 +107,8 @@ _OPT_LEVELS = {"disable": "ORT_DISABLE_ALL", "basic": "ORT_ENABLE_BASIC", "exten
 
 
 _ARENA: dict[str, bool] = {}
+_POOL: dict[str, Any] = {}  # {"threads": n} once the process-wide onnxruntime thread pool is on
+POOL_ENV = "PROXYTTA_ORT_POOL"  # "own": keep a sleeping pool per session (boards where idle spinning costs power)
 
 
 def _shared_cpu_arena(ort: Any) -> bool:
@@ -121,8 +124,48 @@ def _shared_cpu_arena(ort: Any) -> bool:
     return _ARENA["ok"]
 
 
+def use_shared_thread_pool(threads: int | None) -> bool:
+    """Run every onnxruntime session of this process on one thread pool of `threads` intra-op threads (None:
+    onnxruntime's default, one per physical core) instead of a sleeping pool per session: a frame ~7 % faster
+    (`proxytta bench`, 2 cores), because the engine runs four graphs in turn and each graph's work then lands on a
+    worker that is still awake. Its workers spin for up to ~60 ms after a run before they sleep (onnxruntime's
+    default), which is why the device-side commands turn it on (`proxytta run / replay / bench / sweep`) and a
+    library caller decides for itself. Irreversible for the process: from then on every session must join the
+    pool (`ort_session` sees to it for the kit's own). False where the environment variable PROXYTTA_ORT_POOL is
+    "own" or this onnxruntime has no global pool."""
+    if "threads" in _POOL:  # already on: its size is the first caller's
+        return True
+    if os.environ.get(POOL_ENV, "shared") == "own":
+        return False
+    try:
+        from onnxruntime.capi import _pybind_state
+
+        _pybind_state.set_global_thread_pool_sizes(int(threads or 0), 1)
+    except Exception:  # an onnxruntime build without global thread pools
+        return False
+    _POOL["threads"] = threads
+    return True
+
+
+def shared_thread_pool() -> bool:
+    """Whether this process runs its onnxruntime sessions on the shared pool (`use_shared_thread_pool`)."""
+    return "threads" in _POOL
+
+
+def ort_session(model: str | bytes, opts: Any = None, providers: Iterable[str] | None = None) -> Any:
+    """An onnxruntime InferenceSession, joining the process-wide pool when it is on (a per-session pool is then
+    refused by onnxruntime; the session's own thread counts are ignored)."""
+    import onnxruntime as ort
+
+    opts = opts or ort.SessionOptions()
+    if shared_thread_pool():
+        opts.use_per_session_threads = False
+        opts.intra_op_num_threads = opts.inter_op_num_threads = 0  # the pool's, not the session's
+    return ort.InferenceSession(model, sess_options=opts, providers=list(providers or ["CPUExecutionProvider"]))
+
+
 class Bundle:
-    """A checked bundle folder. Sessions are cached per (file, providers, threads, opt_level, spinning)."""
+    """A checked bundle folder. Sessions are cached per (file, providers, threads, opt_level)."""
 
     def __init__(self, path: Path, manifest: dict[str, Any]):
         self.path = path
@@ -175,19 +218,20 @@ class Bundle:
 
     # -- loading -------------------------------------------------------------------------------------------
     def session(self, graph_file: str, providers: Iterable[str] | None = None, threads: int | None = None,
-                opt_level: str = "all", spinning: bool = False) -> Any:
+                opt_level: str = "all") -> Any:
         """An onnxruntime InferenceSession of one of the bundle's graphs (cached).
 
         Settings measured with `proxytta bench` (width 32, 240×320, 2 cores): intra-op threads = `threads` and one
-        inter-op thread; the pool's threads sleep instead of spinning between runs (`spinning`), since the engine
-        alternates onnxruntime with torch and a spinning pool takes the cores torch needs (a frame 1.4–1.5× faster);
+        inter-op thread, on the process-wide pool when it is on (`use_shared_thread_pool`); else a pool per session
+        whose threads sleep instead of spinning between runs, since the engine alternates four graphs and torch,
+        and one spinning pool per session took the cores the busy one and torch needed (a frame 1.4–1.5× slower);
         every session of the process allocates from one shared CPU arena without per-run memory patterns (they run
         one after another, so the peak is the largest graph's, not the sum: −55 MB, same speed); "all"
         optimisations (blocked-layout convs: "extended" or "basic" are 1.3–1.4× slower)."""
         import onnxruntime as ort
 
         provs = tuple(providers) if providers else ("CPUExecutionProvider",)
-        key = (graph_file, provs, threads, opt_level, spinning)
+        key = (graph_file, provs, threads, opt_level)
         if key not in self._sessions:
             if graph_file not in self.manifest["files"]:
                 raise BundleError(f"{self.path / graph_file}: not part of this bundle")
@@ -198,14 +242,13 @@ class Bundle:
             if threads:
                 opts.intra_op_num_threads = int(threads)
                 opts.inter_op_num_threads = 1
-            opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
-            opts.add_session_config_entry("session.inter_op.allow_spinning", "1" if spinning else "0")
+            opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+            opts.add_session_config_entry("session.inter_op.allow_spinning", "0")
             if _shared_cpu_arena(ort):
                 opts.enable_mem_pattern = False
                 opts.add_session_config_entry("session.use_env_allocators", "1")
             opts.log_severity_level = 3
-            self._sessions[key] = ort.InferenceSession(str(self.path / graph_file), sess_options=opts,
-                                                       providers=list(provs))
+            self._sessions[key] = ort_session(str(self.path / graph_file), opts, provs)
         return self._sessions[key]
 
     def tensors(self, name: str) -> dict[str, np.ndarray]:

@@ -23,7 +23,7 @@ import torch
 
 from proxytta_edge.adapters.atomic import atomic_path, atomic_write_text
 from proxytta_edge.adapters.errors import KitError
-from proxytta_edge.edge_runtime.bundle import (ADAPTER_FILE, BN_PREFIX, ENCODE_OUTPUTS, MANIFEST, NULL_FEATURE_FILE,
+from proxytta_edge.edge_runtime.bundle import (ort_session, ADAPTER_FILE, BN_PREFIX, ENCODE_OUTPUTS, MANIFEST, NULL_FEATURE_FILE,
                                  PARITY_FILE, PREDICT_INPUTS, SCHEMA, VARIANTS, graph_file, load_bundle, role_of,
                                  sha256_file)
 from proxytta_edge.edge_runtime.methods import method_table
@@ -236,7 +236,7 @@ def _reduced_precision(staging: Path, ref: _Reference, model: EdgeDC, frames: li
     import onnx
     import onnxruntime as ort
 
-    enc = ort.InferenceSession(str(staging / graph_file("encode", "fast")), providers=["CPUExecutionProvider"])
+    enc = ort_session(str(staging / graph_file("encode", "fast")))
 
     def feeds(fs: list) -> list[dict[str, np.ndarray]]:
         encoded = [dict(zip(ENCODE_OUTPUTS, enc.run(None, {"rgb": to_tensors(f.rgb, f.sparse)[0].numpy(),
@@ -247,7 +247,7 @@ def _reduced_precision(staging: Path, ref: _Reference, model: EdgeDC, frames: li
 
     eval_feeds, gts = feeds(frames), [f.gt for f in frames]
     profile = model.profile.to_dict()
-    fp32 = ort.InferenceSession(str(staging / graph_file("predict", "fast")), providers=["CPUExecutionProvider"])
+    fp32 = ort_session(str(staging / graph_file("predict", "fast")))
     mae32 = predict_mae_mm(fp32, eval_feeds, gts, profile)
     raw = export_graph(predict_spec(fold_batchnorms(model), "fast", ref.pool0), opset, ort_forms=False)
     protos, figures = {}, {}
@@ -262,7 +262,7 @@ def _reduced_precision(staging: Path, ref: _Reference, model: EdgeDC, frames: li
         stamp(proto, {**stamp_props, "graph_role": f"predict_{kind}", "variant": "fast"})
         name = graph_file(f"predict_{kind}", "fast")
         _save_onnx(proto, staging / name)
-        sess = ort.InferenceSession(str(staging / name), providers=["CPUExecutionProvider"])
+        sess = ort_session(str(staging / name))
         mae = predict_mae_mm(sess, eval_feeds, gts, profile)
         rel = None if mae is None or not mae32 else (mae - mae32) / mae32
         why = refusal(kind, rel, max_rel_change)

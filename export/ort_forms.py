@@ -14,7 +14,9 @@ def _passes() -> list[dict]:
     return [{"ConvTranspose": _conv_transpose_as_conv, "Where": _relu_grad_as_mul,
              "GatherND": _nearest_gather_as_resize},
             {"Conv": _conv_of_concat_as_sum},
-            {"Conv": _small_conv_of_depth_to_space}]
+            {"Conv": _small_conv_of_depth_to_space},
+            {"DepthToSpace": _depth_to_space_as_conv_transpose},
+            {"Conv": _channel_scale_into_weight}]
 
 
 def ort_friendly(proto: "onnx.ModelProto", passes: int | None = None) -> "onnx.ModelProto":  # noqa: F821
@@ -39,7 +41,16 @@ def ort_friendly(proto: "onnx.ModelProto", passes: int | None = None) -> "onnx.M
     Pass 3
     - Conv(DepthToSpace(P)) with a small output (s²·Cout ≤ 16, e.g. the 1-channel depth head) → DepthToSpace(Conv'(P)):
       the same multiply-adds on the low-resolution phases, which onnxruntime pads to 16 output channels anyway,
-      and the DepthToSpace moves s² times fewer values."""
+      and the DepthToSpace moves s² times fewer values.
+    Pass 4
+    - DepthToSpace(x, s) → ConvTranspose(x, one-hot W, kernel s, stride s): onnxruntime's DepthToSpace is a generic
+      6-D transpose, 2–4× slower than its ConvTranspose on the same move (exact: each output is one input × 1).
+      When x comes from a Conv read by nothing else, that conv's output channels are permuted from DCR to CRD order
+      (channel c·s² + k instead of k·C + c) so the move is a grouped ConvTranspose (s² inputs → 1 output per
+      group), 1.2–3× faster still than the dense one-hot form used otherwise.
+    Pass 5
+    - Conv(x · s, W) with s a constant per-channel scale (a frozen BatchNorm's backward: γ/σ) → Conv(x, W · s over
+      its input channels): the element-wise Mul before the conv disappears."""
     import onnx
 
     for rewrites in _passes()[:passes]:
@@ -465,3 +476,88 @@ def _nearest_gather_as_resize(node, ctx: _Rewrite) -> list | None:
     return [helper.make_node("Resize", [before.input[0], "", scales], [users[0].output[0]], name=node.name or
                              ctx.names("resize"), mode="nearest", coordinate_transformation_mode="asymmetric",
                              nearest_mode="floor")]
+
+
+def pixel_shuffle_weight(channels: int, s: int, grouped: bool):
+    """The ConvTranspose weight (kernel s, stride s) that moves s² phases into an s×s block, exactly: grouped
+    (group = channels, CRD input order c·s² + k) → [channels·s², 1, s, s]; dense (DCR order k·channels + c) →
+    [channels·s², channels, s, s]. Phase k lands at block offset (k // s, k % s), as DepthToSpace puts it."""
+    import numpy as np
+
+    w = np.zeros((channels * s * s, 1 if grouped else channels, s, s), np.float32)
+    for c in range(channels):
+        for k in range(s * s):
+            if grouped:
+                w[c * s * s + k, 0, k // s, k % s] = 1.0
+            else:
+                w[k * channels + c, c, k // s, k % s] = 1.0
+    return w
+
+
+def _depth_to_space_as_conv_transpose(node, ctx: _Rewrite) -> list | None:
+    """DepthToSpace(x, s, DCR) → ConvTranspose (see ort_friendly, pass 4)."""
+    import numpy as np
+    from onnx import helper
+
+    a = node_attrs(node)
+    s, mode = a.get("blocksize"), a.get("mode", b"DCR")
+    shape = ctx.shapes.get(node.input[0])
+    if mode not in (b"DCR", "DCR") or not s or not shape or len(shape) != 4 or 0 in shape or shape[1] % (s * s):
+        return None
+    cout = shape[1] // (s * s)
+    conv = ctx.producer.get(node.input[0])
+    nodes, x = [], node.input[0]
+    grouped = (conv is not None and conv.op_type == "Conv" and node_attrs(conv).get("group", 1) == 1
+               and len(ctx.consumers.get(node.input[0], [])) == 1 and node.input[0] not in ctx.outputs)
+    if grouped:
+        # new channel c·s² + k is old channel k·cout + c
+        perm = np.array([k * cout + c for c in range(cout) for k in range(s * s)], np.int64)
+        conv_in = list(conv.input)
+        for i in range(1, len(conv_in)):
+            if not conv_in[i]:
+                continue
+            if conv_in[i] in ctx.inits and len(ctx.consumers.get(conv_in[i], [])) == 1:
+                conv_in[i] = ctx.add(ctx.const(conv_in[i])[perm], f"{conv_in[i]}_crd")
+            else:  # shared or computed: permuted in the graph (constant-folded at load when constant)
+                out = ctx.names(f"{conv_in[i]}_crd")
+                nodes.append(helper.make_node("Gather", [conv_in[i], ctx.add(perm, "crd_order")], [out], axis=0))
+                conv_in[i] = out
+        x = ctx.names(f"{node.input[0]}_crd")
+        ctx.dropped.add(id(conv))
+        nodes.append(helper.make_node("Conv", conv_in, [x], name=conv.name or ctx.names("conv"),
+                                      **node_attrs(conv)))
+    w = ctx.add(pixel_shuffle_weight(cout, s, grouped), "pixel_shuffle")
+    nodes.append(helper.make_node("ConvTranspose", [x, w], [node.output[0]], name=node.name or ctx.names("shuffle"),
+                                  kernel_shape=[s, s], strides=[s, s], group=cout if grouped else 1))
+    return nodes
+
+
+
+def _channel_scale_into_weight(node, ctx: _Rewrite) -> list | None:
+    """Conv(Mul(x, s), W, b), s constant of shape [1, C, 1, 1] or [C, 1, 1], group 1 → Conv(x, W · s[None, :], b)."""
+    from onnx import helper
+
+    mul = ctx.producer.get(node.input[0])
+    if (mul is None or mul.op_type != "Mul" or node_attrs(node).get("group", 1) != 1
+            or mul.output[0] in ctx.outputs):
+        return None
+    x_shape = ctx.shapes.get(node.input[0])
+    for j in (0, 1):
+        scale = ctx.value(mul.input[1 - j])
+        if (scale is not None and x_shape and len(x_shape) == 4 and ctx.shapes.get(mul.input[j]) == x_shape
+                and scale.ndim in (3, 4) and scale.shape[-3:] == (x_shape[1], 1, 1) and scale.size == x_shape[1]):
+            x = mul.input[j]
+            break
+    else:
+        return None
+    w = node.input[1]
+    per_in = scale.reshape(1, -1, 1, 1).astype("float32")
+    nodes = []
+    if w in ctx.inits and len(ctx.consumers.get(w, [])) == 1:
+        w_scaled = ctx.add(ctx.const(w) * per_in, f"{w}_scaled")
+    else:  # shared or computed: scaled in the graph (constant-folded at load when constant)
+        w_scaled = ctx.names(f"{w}_scaled")
+        nodes.append(helper.make_node("Mul", [w, ctx.add(per_in, "channel_scale")], [w_scaled]))
+    nodes.append(helper.make_node("Conv", [x, w_scaled] + list(node.input[2:]), list(node.output),
+                                  name=node.name or ctx.names("conv"), **node_attrs(node)))
+    return nodes

@@ -36,7 +36,14 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
+# commands that run the edge runtime's sessions: from the console they share one onnxruntime thread pool
+POOLED_COMMANDS = ("run", "replay", "bench", "sweep")
+
+
+def main(argv: list[str] | None = None, shared_pool: bool = False) -> int:
+    """`shared_pool`: put a device-side command's onnxruntime sessions on one process-wide pool
+    (edge_runtime.bundle.use_shared_thread_pool); the console entry does, an in-process caller (a test) need not,
+    since the pool is the process's for good."""
     from proxytta_edge.adapters.errors import KitError
 
     parser = build_parser()
@@ -44,6 +51,10 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "_module", None):
         parser.print_help()
         return 2
+    if shared_pool and args.command in POOLED_COMMANDS:
+        from proxytta_edge.edge_runtime.bundle import use_shared_thread_pool
+
+        use_shared_thread_pool(getattr(args, "threads", None))
     try:
         return int(importlib.import_module(args._module).run(args) or 0)
     except KitError as exc:
@@ -54,5 +65,10 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def entry() -> None:
+    """The `proxytta` console command."""
+    sys.exit(main(shared_pool=True))
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

@@ -14,9 +14,12 @@ frame-by-frame rotation; its compilation runs on one frame before the timed ones
 `--size 240x320,480x640` adds one row per resolution (a fast-variant bundle exported for it into a temp folder when
 the bundle is another size): the runtime-only worker's per-frame time, peak RSS and the frame's share of peak.
 
+Between two sides' frames the machine settles for SETTLE_S (untimed): onnxruntime's shared pool keeps a worker
+spinning for up to ~60 ms after a run, and torch's OpenMP team spins after its parallel regions, so without the gap
+each side's next frame would start on a core the other one still holds.
+
 On a busy small CPU the reference's OpenMP team stalls at its barriers (frames of seconds; the runtime keeps its
-torch ops on one thread and its onnxruntime pool from spinning, so it barely notices): the speed-up is then that
-of the load, not of the code. The table says so when the reference's p95 exceeds 3× its median; measure on a
+torch ops on one thread, so it barely notices): the speed-up is then that of the load, not of the code. The table says so when the reference's p95 exceeds 3× its median; measure on a
 quiet machine, or with --threads 1."""
 from __future__ import annotations
 
@@ -35,6 +38,7 @@ from .defaults import DEFAULT_BUNDLE, DEFAULT_MODEL, SAMPLE_STREAM
 BENCH_METHODS = ("none", "proxytta-fast", "proxytta")
 MODES = ("adapt-then-predict", "low-latency")
 HEADLINE = "proxytta-fast/adapt-then-predict"
+SETTLE_S = 0.1  # idle between two sides' frames: longer than either side's thread pool spins after its work
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -155,6 +159,7 @@ def run(args: argparse.Namespace) -> int:
         order = list(sides)
         for k, f in enumerate(frames):
             for side in order[k % len(order):] + order[:k % len(order)]:  # each side first in turn
+                time.sleep(SETTLE_S)
                 res = sides[side].process(f.rgb, f.sparse, k)
                 if k >= args.warmup:
                     met = depth_metrics(res.depth, f.gt, prof["eval_min"], prof["eval_max"], prof.get("bottom_crop"))
@@ -199,6 +204,8 @@ def run(args: argparse.Namespace) -> int:
     main = results.get(HEADLINE) or next(iter(results.values()))
     headline_worker = workers.get(HEADLINE.split("/")[0]) or next(iter(workers.values()))
     if args.json:
+        from proxytta_edge.edge_runtime.bundle import shared_thread_pool
+
         out = {"reference_ms": main["reference"]["total_ms"]["median"],
                "runtime_ms": main["runtime"]["total_ms"]["median"], "speedup": main["speedup"],
                "peak_rss_mb": headline_worker["peak_rss_mb"], "startup_ms": headline_worker["startup_ms"],
@@ -208,6 +215,7 @@ def run(args: argparse.Namespace) -> int:
                "frame_share_of_peak": main["achieved_share_of_peak"],
                "proxy_target_ms": main.get("proxy_target_ms"), "headline": HEADLINE
                if HEADLINE in results else next(iter(results)), "threads": args.threads,
+               "ort_thread_pool": "shared" if shared_thread_pool() else "per session",
                "size": [bundle.height, bundle.width], "frames": args.frames, "warmup": args.warmup,
                "precision": args.precision, "methods": results, "runtime_only": workers, "sizes": sizes,
                "reduced_precision": precisions}
@@ -310,10 +318,13 @@ def _size_rows(args: argparse.Namespace, bundle, model, heads, todo: list[tuple[
 
 def _print_table(args: argparse.Namespace, bundle, results: dict, workers: dict, peaks: list[float],
                  sizes: list[dict], precisions: dict[str, dict]) -> None:
+    from proxytta_edge.edge_runtime.bundle import shared_thread_pool
+
     compiled = args.compiled
     sides = "reference, compiled reference and runtime" if compiled else "reference and runtime"
     print(f"{bundle.path} at {bundle.height}×{bundle.width}, {args.threads} threads, {args.frames} timed frames "
-          f"(+{args.warmup} warm-up) per row, {sides} in turn per frame; runtime predict {args.precision}")
+          f"(+{args.warmup} warm-up) per row, {sides} in turn per frame; runtime predict {args.precision}, "
+          f"onnxruntime {'shared thread pool' if shared_thread_pool() else 'a thread pool per session'}")
     comp_head = f" {'compiled ms':>15} {'vs comp':>7}" if compiled else ""
     head = (f"{'method/mode':<34} {'reference ms':>15}{comp_head} {'runtime ms':>15} {'speed-up':>8} {'MAE ref':>8} "
             f"{'MAE rt':>8} {'ΔMAE':>6} {'GFLOP':>6} {'GFLOP/s':>7}")

@@ -132,3 +132,52 @@ def test_info_prints_graphs_roles_presets_and_figures(bundle_dir: Path, capsys):
         assert needle in text, needle
     assert main(["info", str(bundle_dir), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["schema"] == SCHEMA
+
+
+_POOLED = """
+import json, sys
+import numpy as np
+from proxytta_edge.edge_runtime.bench import _random_frame
+from proxytta_edge.edge_runtime.bundle import load_bundle, ort_session, shared_thread_pool, use_shared_thread_pool
+from proxytta_edge.edge_runtime.engine import Engine
+from proxytta_edge.edge_runtime.methods import get_method, methods_from_manifest
+bundle_dir, out = sys.argv[1], sys.argv[2]
+on = use_shared_thread_pool(2)
+b = load_bundle(bundle_dir)
+engine = Engine(b, get_method("proxytta-fast", table=methods_from_manifest(b.presets)), threads=2)
+depths = [engine.process(*_random_frame(b.height, b.width)).depth for _ in range(2)]
+np.save(out, np.stack(depths))
+import onnxruntime as ort
+try:
+    ort.InferenceSession(str(b.path / "encode.onnx"), providers=["CPUExecutionProvider"])
+    plain = "accepted"
+except Exception:
+    plain = "refused"
+ort_session(str(b.path / "encode.onnx"))  # the kit's own sessions join the pool
+print(json.dumps({"on": on, "shared": shared_thread_pool(), "plain_session": plain}))
+"""
+
+
+def test_the_shared_thread_pool_gives_the_same_adaptation_and_the_kit_sessions_join_it(bundle_dir, tmp_path):
+    """use_shared_thread_pool (what the device-side console commands turn on) runs the engine's sessions on one
+    process-wide onnxruntime pool: the same depths after adapting on two frames as with a pool per session; once on,
+    onnxruntime refuses a session with a pool of its own, and ort_session (the kit's) joins instead. In a
+    subprocess, because the pool is the process's for good. PROXYTTA_ORT_POOL=own keeps a pool per session."""
+    import os
+
+    from proxytta_edge.edge_runtime.bench import _random_frame
+    from proxytta_edge.edge_runtime.engine import Engine
+    from proxytta_edge.edge_runtime.methods import get_method, methods_from_manifest
+
+    b = load_bundle(bundle_dir)
+    engine = Engine(b, get_method("proxytta-fast", table=methods_from_manifest(b.presets)), threads=2)
+    want = np.stack([engine.process(*_random_frame(H, W)).depth for _ in range(2)])
+    for pool, expect in (("shared", True), ("own", False)):
+        out = tmp_path / f"{pool}.npy"
+        res = subprocess.run([sys.executable, "-c", _POOLED, str(bundle_dir), str(out)], capture_output=True,
+                             text=True, env={**os.environ, "PROXYTTA_ORT_POOL": pool}, timeout=300)
+        assert res.returncode == 0, res.stderr[-2000:]
+        report = json.loads(res.stdout.strip().splitlines()[-1])
+        assert report["on"] is expect and report["shared"] is expect
+        assert report["plain_session"] == ("refused" if expect else "accepted")
+        np.testing.assert_allclose(np.load(out), want, rtol=1e-5, atol=1e-6)

@@ -7,7 +7,7 @@ import pytest
 from onnx import TensorProto, helper, numpy_helper
 
 from proxytta_edge.edge_runtime.bench import graph_macs
-from proxytta_edge.export.ort_forms import ort_friendly, phase_conv_weight
+from proxytta_edge.export.ort_forms import ort_friendly, phase_conv_weight, pixel_shuffle_weight
 
 
 def _model(nodes, inputs, outputs, inits):
@@ -91,7 +91,7 @@ def test_small_conv_after_depth_to_space_runs_on_the_phases(tmp_path, s, k, cout
              helper.make_node("Conv", ["up", "w", "bias"], ["y"], kernel_shape=[k, k], pads=[p] * 4)]
     before = _model(nodes, [("phases", [1, s * s * cin, h, wd])], [("y", [1, cout, s * h, s * wd])],
                     {"w": w, "bias": bias})
-    after = ort_friendly(onnx.ModelProto.FromString(before.SerializeToString()))
+    after = ort_friendly(onnx.ModelProto.FromString(before.SerializeToString()), passes=3)
     convs = [n for n in after.graph.node if n.op_type == "Conv"]
     assert len(convs) == 1 and convs[0].input[0] == "phases" and _ops(after)[-1] == "DepthToSpace"
     feeds = {"phases": rng.standard_normal((1, s * s * cin, h, wd)).astype(np.float32)}
@@ -107,5 +107,79 @@ def test_a_wide_conv_after_depth_to_space_is_left_alone():
     nodes = [helper.make_node("DepthToSpace", ["phases"], ["up"], blocksize=2, mode="DCR"),
              helper.make_node("Conv", ["up", "w"], ["y"], kernel_shape=[3, 3], pads=[1, 1, 1, 1])]
     before = _model(nodes, [("phases", [1, 12, 4, 4])], [("y", [1, 8, 8, 8])], {"w": w})
-    after = ort_friendly(onnx.ModelProto.FromString(before.SerializeToString()))
+    after = ort_friendly(onnx.ModelProto.FromString(before.SerializeToString()), passes=3)
     assert _ops(after) == ["DepthToSpace", "Conv"]
+
+
+@pytest.mark.parametrize("s,shared", [(2, False), (2, True), (3, False)])
+def test_depth_to_space_after_a_conv_becomes_a_grouped_conv_transpose(tmp_path, s, shared):
+    """Conv → DepthToSpace(DCR) → the conv's output channels permuted to CRD order → grouped one-hot ConvTranspose:
+    no DepthToSpace left, the same values (a move: each output is one input × 1), the same useful work; a weight
+    the graph also reads elsewhere is permuted in the graph (Gather), so the file holds it once."""
+    rng = np.random.default_rng(4)
+    cout, cin, h, wd = 3, 5, 4, 6
+    w = rng.standard_normal((s * s * cout, cin, 3, 3)).astype(np.float32)
+    bias = rng.standard_normal(s * s * cout).astype(np.float32)
+    nodes = [helper.make_node("Conv", ["x", "w", "bias"], ["phases"], kernel_shape=[3, 3], pads=[1, 1, 1, 1]),
+             helper.make_node("DepthToSpace", ["phases"], ["y"], blocksize=s, mode="DCR")]
+    outputs = [("y", [1, cout, s * h, s * wd])]
+    if shared:
+        nodes.append(helper.make_node("Conv", ["x", "w"], ["y2"], kernel_shape=[3, 3], pads=[1, 1, 1, 1]))
+        outputs.append(("y2", [1, s * s * cout, h, wd]))
+    before = _model(nodes, [("x", [1, cin, h, wd])], outputs, {"w": w, "bias": bias})
+    after = ort_friendly(onnx.ModelProto.FromString(before.SerializeToString()))
+    assert "DepthToSpace" not in _ops(after)
+    shuffle = [n for n in after.graph.node if n.op_type == "ConvTranspose"]
+    group = {a.name: helper.get_attribute_value(a) for a in shuffle[0].attribute}["group"]
+    assert len(shuffle) == 1 and group == cout  # one group per output channel
+    assert ("Gather" in _ops(after)) == shared
+    assert sum(int(np.prod(i.dims)) == w.size for i in after.graph.initializer) == 1
+    _same(tmp_path, before, after, {"x": rng.standard_normal((1, cin, h, wd)).astype(np.float32)}, tol=1e-6)
+
+
+def test_depth_to_space_of_an_input_becomes_a_dense_one_hot_conv_transpose(tmp_path):
+    """Without a conv to permute, DepthToSpace(DCR) → ConvTranspose with the dense one-hot weight: bit-exact."""
+    rng = np.random.default_rng(5)
+    nodes = [helper.make_node("DepthToSpace", ["x"], ["y"], blocksize=2, mode="DCR")]
+    before = _model(nodes, [("x", [1, 12, 5, 7])], [("y", [1, 3, 10, 14])], {})
+    after = ort_friendly(onnx.ModelProto.FromString(before.SerializeToString()))
+    assert _ops(after) == ["ConvTranspose"]
+    x = rng.standard_normal((1, 12, 5, 7)).astype(np.float32)
+    np.testing.assert_array_equal(_run(after, {"x": x})[0], _run(before, {"x": x})[0])
+    _same(tmp_path, before, after, {"x": x})
+    dense = pixel_shuffle_weight(3, 2, grouped=False)
+    assert dense.shape == (12, 3, 2, 2) and dense.sum() == 12 and np.count_nonzero(dense.reshape(12, -1), 1).max() == 1
+
+
+@pytest.mark.parametrize("shared", [False, True])
+def test_a_constant_channel_scale_before_a_conv_moves_into_its_weight(tmp_path, shared):
+    """Conv(x · s, W) with s [1, C, 1, 1] constant (a frozen BatchNorm's backward) → Conv(x, W · s): no Mul on the
+    activations any more, the same result and work; a weight the graph reads elsewhere is scaled in the graph."""
+    rng = np.random.default_rng(6)
+    c, h, wd = 4, 6, 7
+    w = rng.standard_normal((5, c, 3, 3)).astype(np.float32)
+    scale = rng.uniform(0.5, 2.0, (1, c, 1, 1)).astype(np.float32)
+    nodes = [helper.make_node("Mul", ["x", "scale"], ["xs"]),
+             helper.make_node("Conv", ["xs", "w"], ["y"], kernel_shape=[3, 3], pads=[1, 1, 1, 1])]
+    outputs = [("y", [1, 5, h, wd])]
+    if shared:
+        nodes.append(helper.make_node("Conv", ["x", "w"], ["y2"], kernel_shape=[3, 3], pads=[1, 1, 1, 1]))
+        outputs.append(("y2", [1, 5, h, wd]))
+    before = _model(nodes, [("x", [1, c, h, wd])], outputs, {"w": w, "scale": scale})
+    after = ort_friendly(onnx.ModelProto.FromString(before.SerializeToString()))
+    activation_muls = [n for n in after.graph.node if n.op_type == "Mul" and "x" in n.input]
+    assert activation_muls == []
+    assert ("Mul" in _ops(after)) == shared  # the shared weight's scaling, folded by onnxruntime at load
+    _same(tmp_path, before, after, {"x": rng.standard_normal((1, c, h, wd)).astype(np.float32)})
+
+
+def test_a_scale_that_is_not_per_channel_stays_before_the_conv():
+    """A full-tensor (per-pixel) constant is not a channel scale: the Mul stays where it is."""
+    rng = np.random.default_rng(7)
+    nodes = [helper.make_node("Mul", ["x", "scale"], ["xs"]),
+             helper.make_node("Conv", ["xs", "w"], ["y"], kernel_shape=[1, 1])]
+    before = _model(nodes, [("x", [1, 2, 3, 3])], [("y", [1, 2, 3, 3])],
+                    {"w": rng.standard_normal((2, 2, 1, 1)).astype(np.float32),
+                     "scale": rng.standard_normal((1, 2, 3, 3)).astype(np.float32)})
+    after = ort_friendly(onnx.ModelProto.FromString(before.SerializeToString()))
+    assert _ops(after) == ["Mul", "Conv"]
