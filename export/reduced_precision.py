@@ -60,6 +60,18 @@ class _Feeds:
 INT8_METHODS = ("minmax", "entropy", "percentile")
 
 
+def is_phase_move(node: Any, graph: Any) -> bool:
+    """A DepthToSpace, or a ConvTranspose with a one-hot weight (ort_forms' form of it): values moved, not mixed."""
+    from onnx import numpy_helper
+
+    from proxytta_edge.edge_runtime.bench import is_pixel_shuffle
+
+    if node.op_type == "DepthToSpace":
+        return True
+    w = next((i for i in graph.initializer if node.op_type == "ConvTranspose" and i.name == node.input[1]), None)
+    return w is not None and is_pixel_shuffle(numpy_helper.to_array(w))
+
+
 def full_resolution_nodes(proto: Any) -> list[str]:
     """Names of the nodes that produce a tensor at the graph's full input resolution (the output head: the last
     upsampling, the 1-channel output conv, the logit-space residual on the prior) and everything after them. These
@@ -73,13 +85,14 @@ def full_resolution_nodes(proto: Any) -> list[str]:
     full = max((s[-2:] for s in shapes.values() if len(s) == 4), key=lambda hw: hw[0] * hw[1])
     at_full = {n.name for n in g.node if any(shapes.get(o, [])[-2:] == full for o in n.output)}
     # a head that ort_forms moved onto sub-pixel phases (a conv whose output only a full-resolution
-    # DepthToSpace reads) is still the head
+    # DepthToSpace reads, or the one-hot ConvTranspose that pass 4 writes for it) is still the head
     readers: dict[str, list] = {}
     for n in g.node:
         for i in n.input:
             readers.setdefault(i, []).append(n)
+    moves = {n.name for n in g.node if is_phase_move(n, g)}
     phases = {n.name for n in g.node for o in n.output
-              if readers.get(o) and all(r.op_type == "DepthToSpace" and r.name in at_full for r in readers[o])}
+              if readers.get(o) and all(r.name in moves and r.name in at_full for r in readers[o])}
     return [n.name for n in g.node if n.name in at_full | phases]
 
 

@@ -5,7 +5,7 @@ import onnx
 import pytest
 
 from proxytta_edge.edge_runtime.bundle import load_bundle
-from proxytta_edge.export.reduced_precision import full_resolution_nodes, refusal
+from proxytta_edge.export.reduced_precision import full_resolution_nodes, is_phase_move, refusal
 from tests.conftest import TINY_SIZE, TINY_STREAM
 
 
@@ -19,7 +19,8 @@ def test_refusal_rule():
 
 def test_full_resolution_nodes_are_the_head(tiny_bundle):
     """The nodes at the input resolution (the last upsampling, the output conv, the logit-space residual), and a
-    conv that only a full-resolution DepthToSpace reads (the head on sub-pixel phases, ort_forms), nothing else."""
+    conv that only a full-resolution DepthToSpace reads (the head on sub-pixel phases, ort_forms; in the shipped form
+    the one-hot ConvTranspose of pass 4 does the move), nothing else."""
     proto = onnx.shape_inference.infer_shapes(onnx.load(str(tiny_bundle / "predict.onnx")))
     names = set(full_resolution_nodes(proto))
     shapes = {vi.name: [d.dim_value for d in vi.type.tensor_type.shape.dim]
@@ -35,10 +36,11 @@ def test_full_resolution_nodes_are_the_head(tiny_bundle):
             readers.setdefault(i, []).append(n)
     for n in convs:
         full = shapes[n.output[0]][-2:] == list(TINY_SIZE)
-        to_full = all(r.op_type == "DepthToSpace" and shapes[r.output[0]][-2:] == list(TINY_SIZE)
+        to_full = all(is_phase_move(r, proto.graph) and shapes[r.output[0]][-2:] == list(TINY_SIZE)
                       for r in readers[n.output[0]])
         assert (full or to_full) == (n.name in names), n.name
-    assert any(n.op_type == "DepthToSpace" for n in proto.graph.node if n.name in names)
+    moves = [n for n in proto.graph.node if n.name in names and is_phase_move(n, proto.graph)]
+    assert [n.op_type for n in moves] == ["ConvTranspose"]  # the head's phases, moved to full resolution
 
 
 def test_export_refuses_a_graph_over_the_threshold(tiny_model_dir, tmp_path, capsys):
