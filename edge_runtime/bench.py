@@ -206,7 +206,8 @@ def _worker(argv: list[str]) -> int:
     totals = [engine.process(*frames[i % len(frames)]).timings_ms["total"] for i in range(1, max(1, args.frames))]
     mods = sys.modules
     print(json.dumps({
-        "method": args.method, "ort_thread_pool": "shared" if pooled else "per session", "peak_rss_mb": peak_rss_mb(), "import_ms": import_ms, "startup_ms": startup_ms,
+        "method": args.method, "ort_thread_pool": "shared" if pooled else "per session",
+        "peak_rss_mb": peak_rss_mb(), "import_ms": import_ms, "startup_ms": startup_ms,
         "frame_ms": float(np.median(totals)) if totals else None,
         "export_imported": any(m == "proxytta_edge.export" or m.startswith("proxytta_edge.export.") for m in mods),
         "torch_onnx_imported": "torch.onnx" in mods or "onnxscript" in mods,

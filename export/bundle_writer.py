@@ -23,9 +23,9 @@ import torch
 
 from proxytta_edge.adapters.atomic import atomic_path, atomic_write_text
 from proxytta_edge.adapters.errors import KitError
-from proxytta_edge.edge_runtime.bundle import (ort_session, ADAPTER_FILE, BN_PREFIX, ENCODE_OUTPUTS, MANIFEST, NULL_FEATURE_FILE,
-                                 PARITY_FILE, PREDICT_INPUTS, SCHEMA, VARIANTS, graph_file, load_bundle, role_of,
-                                 sha256_file)
+from proxytta_edge.edge_runtime.bundle import (ADAPTER_FILE, BN_PREFIX, ENCODE_OUTPUTS, MANIFEST, NULL_FEATURE_FILE,
+                                               PARITY_FILE, PREDICT_INPUTS, SCHEMA, VARIANTS, graph_file, load_bundle,
+                                               ort_session, role_of, sha256_file)
 from proxytta_edge.edge_runtime.methods import method_table
 
 from .model import EdgeDC, count_parameters, to_tensors
@@ -234,7 +234,6 @@ def _reduced_precision(staging: Path, ref: _Reference, model: EdgeDC, frames: li
     """Writes predict_fp16/int8.onnx when its MAE change is within `max_rel_change` (reduced_precision.refusal);
     returns ({file: proto}, manifest 'reduced_precision', which records a refused graph's figures too)."""
     import onnx
-    import onnxruntime as ort
 
     enc = ort_session(str(staging / graph_file("encode", "fast")))
 

@@ -338,15 +338,23 @@ def _relu_grad_as_mul(node, ctx: _Rewrite) -> list | None:
             helper.make_node("Cast", [positive], [mask], name=ctx.names("cast"), to=TensorProto.FLOAT), mul]
 
 
+def _changed_weight(w_name: str, ctx: _Rewrite, suffix: str, change, graph_op, user_count: int = 1
+                    ) -> tuple[list, str]:
+    """(nodes, name) of a weight changed by `change` (numpy): stored changed when only the rewritten nodes read the
+    weight, else the same change as the graph node `graph_op(w_name, out)` makes (onnxruntime folds it once at load
+    when the weight is constant, so the file holds the weight once)."""
+    if w_name in ctx.inits and len(ctx.consumers.get(w_name, [])) <= user_count:
+        return [], ctx.add(change(ctx.const(w_name)), f"{w_name}_{suffix}")
+    out = ctx.names(f"{w_name}_{suffix}")
+    return [graph_op(w_name, out)], out
+
+
 def _weight_channels(w_name: str, lo: int, hi: int, ctx: _Rewrite, user_count: int) -> tuple[list, str]:
-    """(nodes, name) of input channels lo:hi of a conv weight: a stored slice when only the rewritten nodes read
-    the weight, else a Slice in the graph (constant-folded at load, so the file holds the weight once)."""
+    """(nodes, name) of input channels lo:hi of a conv weight (`_changed_weight`)."""
     import numpy as np
 
-    if w_name in ctx.inits and len(ctx.consumers.get(w_name, [])) <= user_count:
-        return [], ctx.add(np.ascontiguousarray(ctx.const(w_name)[:, lo:hi]), f"{w_name}_in{lo}")
-    out = ctx.names(f"{w_name}_in{lo}")
-    return [_channel_slice_node(w_name, lo, hi, out, ctx)], out
+    return _changed_weight(w_name, ctx, f"in{lo}", lambda w: np.ascontiguousarray(w[:, lo:hi]),
+                           lambda src, out: _channel_slice_node(src, lo, hi, out, ctx), user_count)
 
 
 def _channel_slice_node(w_name: str, lo: int, hi: int, out: str, ctx: _Rewrite):
@@ -512,16 +520,14 @@ def _depth_to_space_as_conv_transpose(node, ctx: _Rewrite) -> list | None:
     if grouped:
         # new channel c·s² + k is old channel k·cout + c
         perm = np.array([k * cout + c for c in range(cout) for k in range(s * s)], np.int64)
-        conv_in = list(conv.input)
-        for i in range(1, len(conv_in)):
-            if not conv_in[i]:
-                continue
-            if conv_in[i] in ctx.inits and len(ctx.consumers.get(conv_in[i], [])) == 1:
-                conv_in[i] = ctx.add(ctx.const(conv_in[i])[perm], f"{conv_in[i]}_crd")
-            else:  # shared or computed: permuted in the graph (constant-folded at load when constant)
-                out = ctx.names(f"{conv_in[i]}_crd")
-                nodes.append(helper.make_node("Gather", [conv_in[i], ctx.add(perm, "crd_order")], [out], axis=0))
-                conv_in[i] = out
+        order = ctx.add(perm, "crd_order")
+        conv_in = [conv.input[0]]
+        for name in conv.input[1:]:  # the weight, and the bias if there is one
+            w_nodes, changed = _changed_weight(
+                name, ctx, "crd", lambda v: v[perm],
+                lambda src, out: helper.make_node("Gather", [src, order], [out], axis=0)) if name else ([], name)
+            nodes += w_nodes
+            conv_in.append(changed)
         x = ctx.names(f"{node.input[0]}_crd")
         ctx.dropped.add(id(conv))
         nodes.append(helper.make_node("Conv", conv_in, [x], name=conv.name or ctx.names("conv"),
@@ -532,9 +538,9 @@ def _depth_to_space_as_conv_transpose(node, ctx: _Rewrite) -> list | None:
     return nodes
 
 
-
 def _channel_scale_into_weight(node, ctx: _Rewrite) -> list | None:
     """Conv(Mul(x, s), W, b), s constant of shape [1, C, 1, 1] or [C, 1, 1], group 1 → Conv(x, W · s[None, :], b)."""
+    import numpy as np
     from onnx import helper
 
     mul = ctx.producer.get(node.input[0])
@@ -550,14 +556,10 @@ def _channel_scale_into_weight(node, ctx: _Rewrite) -> list | None:
             break
     else:
         return None
-    w = node.input[1]
-    per_in = scale.reshape(1, -1, 1, 1).astype("float32")
-    nodes = []
-    if w in ctx.inits and len(ctx.consumers.get(w, [])) == 1:
-        w_scaled = ctx.add(ctx.const(w) * per_in, f"{w}_scaled")
-    else:  # shared or computed: scaled in the graph (constant-folded at load when constant)
-        w_scaled = ctx.names(f"{w}_scaled")
-        nodes.append(helper.make_node("Mul", [w, ctx.add(per_in, "channel_scale")], [w_scaled]))
+    per_in = scale.reshape(1, -1, 1, 1).astype(np.float32)
+    nodes, w_scaled = _changed_weight(
+        node.input[1], ctx, "scaled", lambda w: w * per_in,
+        lambda src, out: helper.make_node("Mul", [src, ctx.add(per_in, "channel_scale")], [out]))
     nodes.append(helper.make_node("Conv", [x, w_scaled] + list(node.input[2:]), list(node.output),
                                   name=node.name or ctx.names("conv"), **node_attrs(node)))
     return nodes

@@ -68,7 +68,9 @@ def is_phase_move(node: Any, graph: Any) -> bool:
 
     if node.op_type == "DepthToSpace":
         return True
-    w = next((i for i in graph.initializer if node.op_type == "ConvTranspose" and i.name == node.input[1]), None)
+    if node.op_type != "ConvTranspose":
+        return False
+    w = next((i for i in graph.initializer if i.name == node.input[1]), None)
     return w is not None and is_pixel_shuffle(numpy_helper.to_array(w))
 
 

@@ -19,8 +19,8 @@ spinning for up to ~60 ms after a run, and torch's OpenMP team spins after its p
 each side's next frame would start on a core the other one still holds.
 
 On a busy small CPU the reference's OpenMP team stalls at its barriers (frames of seconds; the runtime keeps its
-torch ops on one thread, so it barely notices): the speed-up is then that of the load, not of the code. The table says so when the reference's p95 exceeds 3× its median; measure on a
-quiet machine, or with --threads 1."""
+torch ops on one thread, so it barely notices): the speed-up is then that of the load, not of the code. The table
+says so when the reference's p95 exceeds 3× its median; measure on a quiet machine, or with --threads 1."""
 from __future__ import annotations
 
 import argparse
@@ -204,8 +204,6 @@ def run(args: argparse.Namespace) -> int:
     main = results.get(HEADLINE) or next(iter(results.values()))
     headline_worker = workers.get(HEADLINE.split("/")[0]) or next(iter(workers.values()))
     if args.json:
-        from proxytta_edge.edge_runtime.bundle import shared_thread_pool
-
         out = {"reference_ms": main["reference"]["total_ms"]["median"],
                "runtime_ms": main["runtime"]["total_ms"]["median"], "speedup": main["speedup"],
                "peak_rss_mb": headline_worker["peak_rss_mb"], "startup_ms": headline_worker["startup_ms"],
@@ -215,7 +213,7 @@ def run(args: argparse.Namespace) -> int:
                "frame_share_of_peak": main["achieved_share_of_peak"],
                "proxy_target_ms": main.get("proxy_target_ms"), "headline": HEADLINE
                if HEADLINE in results else next(iter(results)), "threads": args.threads,
-               "ort_thread_pool": "shared" if shared_thread_pool() else "per session",
+               "ort_thread_pool": _pool(),
                "size": [bundle.height, bundle.width], "frames": args.frames, "warmup": args.warmup,
                "precision": args.precision, "methods": results, "runtime_only": workers, "sizes": sizes,
                "reduced_precision": precisions}
@@ -225,6 +223,13 @@ def run(args: argparse.Namespace) -> int:
                        compile_backend=args.compile_backend)
         print(json.dumps(out))
     return 0
+
+
+def _pool() -> str:
+    """Which onnxruntime thread pool the runtime ran on: "shared" (the console's default) or "per session"."""
+    from proxytta_edge.edge_runtime.bundle import shared_thread_pool
+
+    return "shared" if shared_thread_pool() else "per session"
 
 
 def _rel(value: float | None, ref: float | None) -> float | None:
@@ -318,13 +323,11 @@ def _size_rows(args: argparse.Namespace, bundle, model, heads, todo: list[tuple[
 
 def _print_table(args: argparse.Namespace, bundle, results: dict, workers: dict, peaks: list[float],
                  sizes: list[dict], precisions: dict[str, dict]) -> None:
-    from proxytta_edge.edge_runtime.bundle import shared_thread_pool
-
     compiled = args.compiled
     sides = "reference, compiled reference and runtime" if compiled else "reference and runtime"
     print(f"{bundle.path} at {bundle.height}×{bundle.width}, {args.threads} threads, {args.frames} timed frames "
           f"(+{args.warmup} warm-up) per row, {sides} in turn per frame; runtime predict {args.precision}, "
-          f"onnxruntime {'shared thread pool' if shared_thread_pool() else 'a thread pool per session'}")
+          f"onnxruntime thread pool {_pool()}")
     comp_head = f" {'compiled ms':>15} {'vs comp':>7}" if compiled else ""
     head = (f"{'method/mode':<34} {'reference ms':>15}{comp_head} {'runtime ms':>15} {'speed-up':>8} {'MAE ref':>8} "
             f"{'MAE rt':>8} {'ΔMAE':>6} {'GFLOP':>6} {'GFLOP/s':>7}")
