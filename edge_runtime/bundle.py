@@ -40,6 +40,8 @@ BN_PREFIX, GRAD_BN_PREFIX = "bn.", "grad_bn."
 # full variant (stream BatchNorm): running statistics and the frame-statistics weight in, frame statistics out
 BN_STAT_SUFFIXES = (".running_mean", ".running_var")
 BN_ALPHA, BN_BATCH_PREFIX = "bn.alpha", "bn_batch."
+# frame-invariant work of the per-step graphs, computed once per frame by encode (export/hoist.py)
+HOISTED_PREFIX = "hoisted."
 
 _ROLES = {
     "rgb": "frame_rgb", "sparse": "frame_sparse", "image_feature": "image_feature",
@@ -59,10 +61,13 @@ ROLE_HELP = {
     "bn_statistics": "decoder BatchNorm running mean/var (carried over the stream)",
     "bn_alpha": "weight of the frame's statistics in every decoder BN (0 = running, 1 = the frame's)",
     "bn_batch_statistics": "a decoder BN's statistics on this frame",
+    "hoisted": "frame-invariant part of a per-step graph, computed once per frame by encode",
 }
 
 
 def role_of(name: str) -> str:
+    if name.startswith(HOISTED_PREFIX):
+        return "hoisted"
     if name.startswith(GRAD_BN_PREFIX):
         return "grad_bn_affine"
     if name.startswith(BN_BATCH_PREFIX):
@@ -75,14 +80,19 @@ def role_of(name: str) -> str:
 
 
 def graph_file(role: str, variant: str) -> str:
-    """File name of a graph: encode.onnx is shared; the full variant's graphs end in `_full`."""
-    if role == "encode":
-        return "encode.onnx"
+    """File name of a graph: the full variant's graphs end in `_full` (encode too: each variant's encode also
+    computes the frame-invariant work of that variant's per-step graphs, export/hoist.py)."""
     return f"{role}.onnx" if variant == "fast" else f"{role}_full.onnx"
 
 
 class BundleError(KitError):
     """A bundle that cannot be used as it is; the message names the file."""
+
+
+def feeds_for(session: Any, pool: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The tensors of `pool` that a session takes, by input name (onnxruntime refuses a feed it has no input for;
+    which encode outputs a graph reads depends on what export/hoist.py moved)."""
+    return {i.name: pool[i.name] for i in session.get_inputs()}
 
 
 def sha256_file(path: str | Path) -> str:

@@ -39,8 +39,8 @@ from typing import Any, Iterator
 import numpy as np
 import torch
 
-from .bundle import (BN_ALPHA, BN_BATCH_PREFIX, BN_PREFIX, BN_STAT_SUFFIXES, FEATURES, LOSS_CONSTANTS, Bundle,
-                     rgb_to_input, sparse_to_input)
+from .bundle import (BN_ALPHA, BN_BATCH_PREFIX, BN_PREFIX, BN_STAT_SUFFIXES, FEATURES, HOISTED_PREFIX,
+                     LOSS_CONSTANTS, Bundle, rgb_to_input, sparse_to_input)
 from .guard import DivergenceGuard, Event, GuardConfig
 from .layer import make_adaptation_layer
 from .methods import MethodSpec
@@ -124,9 +124,11 @@ class Engine:
             shape = next(i.shape for i in self.adapt.get_inputs() if i.name == "p_t")
             self._no_proxy_target = np.zeros(shape, np.float32)
         self.proxy = bundle.session(graphs["proxy_target"], **opts) if method.uses_proxy else None
-        # the BN inputs each graph takes (full variant), looked up once, not per frame
+        # the inputs each graph takes (the BN inputs of the full variant; the hoisted encode outputs each reads),
+        # looked up once, not per frame
         self._inputs = {name: {i.name for i in sess.get_inputs()} for name, sess in
                         (("proxy", self.proxy), ("predict", self.predict), ("adapt", self.adapt)) if sess is not None}
+        self._feature_names = [n for n in self._encode_outputs if n in FEATURES or n.startswith(HOISTED_PREFIX)]
         self.null_feature = torch.from_numpy(np.ascontiguousarray(bundle.null_feature))
         m = bundle.manifest
         self.profile = m["profile"]
@@ -293,7 +295,7 @@ class Engine:
         t = time.perf_counter()
         enc = dict(zip(self._encode_outputs, self.encode.run(None, {"rgb": rgb_to_input(rgb),
                                                                      "sparse": sparse_to_input(sparse_in)})))
-        feats = {k: enc[k] for k in FEATURES}
+        feats = {k: enc[k] for k in self._feature_names}
         image_feature = torch.from_numpy(enc["image_feature"])  # a view: ORT's output buffer, no copy
         timings["encode"] = _ms(t)
 
@@ -311,7 +313,7 @@ class Engine:
         steps, losses, depth, last_out = 0, {}, None, None
         n_steps = self._planned_steps(index, t_frame, events) if skip is None else 0
         if n_steps:
-            constants = {**feats, **{k: enc[k] for k in LOSS_CONSTANTS}, **self.weights}
+            constants = self._feeds("adapt", {**feats, **{k: enc[k] for k in LOSS_CONSTANTS}, **self.weights})
             start = self._full_snapshot() if self.guard.config.enabled else None  # undone if the loss runs away
             first_loss = None
             for k in range(n_steps):
@@ -370,7 +372,7 @@ class Engine:
             # on tum_fr1_rpy_late for every adapting method, whatever its lr)
             enc = dict(zip(self._encode_outputs, self.encode.run(None, {"rgb": rgb_to_input(rgb),
                                                                          "sparse": sparse_to_input(sparse)})))
-            depth = self._predict(torch.from_numpy(enc["image_feature"]), {k: enc[k] for k in FEATURES})[0][0, 0]
+            depth = self._predict(torch.from_numpy(enc["image_feature"]), {k: enc[k] for k in self._feature_names})[0][0, 0]
             timings["monitor"] = _ms(t)
         self.stats.frames += 1
         self.stats.steps += steps
@@ -383,15 +385,21 @@ class Engine:
             return self._no_proxy_target  # ignored by the graph when w_proxy = 0
         with torch.no_grad():
             a_null = self.layer(self.null_feature).numpy()
-        return self.proxy.run(None, {"adapted_null_feature": a_null, "d4": feats["d4"], "d8": feats["d8"],
+        return self.proxy.run(None, {"adapted_null_feature": a_null, **self._feeds("proxy", feats),
                                      **self._bn_feeds("proxy")})[0]
+
+    def _feeds(self, graph: str, tensors: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """The tensors a graph takes (a frame's features and hoisted tensors go to the graphs that read them)."""
+        names = self._inputs[graph]
+        return {k: v for k, v in tensors.items() if k in names}
 
     def _predict(self, image_feature: torch.Tensor, feats: dict[str, np.ndarray], source: bool = False
                  ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         layer = self.source_layer if source else self.layer
         with torch.no_grad():
             a = layer(image_feature).numpy()
-        out = self.predict.run(None, {"adapted_feature": a, **feats, **self._bn_feeds("predict", source)})
+        out = self.predict.run(None, {"adapted_feature": a, **self._feeds("predict", feats),
+                                      **self._bn_feeds("predict", source)})
         out = dict(zip(self._predict_outputs, out))
         return out["depth"], out
 

@@ -173,16 +173,23 @@ def base_pool(bundle: Bundle, t: dict[str, np.ndarray], k: int) -> dict[str, np.
     return pool
 
 
+def variant_pool(bundle: Bundle, pool: dict[str, np.ndarray], variant: str) -> dict[str, np.ndarray]:
+    """The pool with the variant's own encode outputs (each variant's encode computes the frame-invariant tensors
+    of its graphs; the features are the same)."""
+    return {**pool, **run(bundle, bundle.graph("encode", variant), pool)}
+
+
 def parity_checks(bundle: Bundle) -> list[Check]:
     t, n = parity_frames(bundle)
     worst = _Worst()
-    enc = bundle.graph("encode", bundle.variants[0])
     for k in range(n):
-        pool = base_pool(bundle, t, k)
-        for name in ENCODE_OUTPUTS:
-            got = pool[name].reshape(-1)[t[f"index.{name}"]]
-            worst.add(enc, "max rel err", max_rel(got, t[f"f{k}.encode.{name}"]), "<=", ENCODE_MAX_REL, name)
+        base = base_pool(bundle, t, k)
         for v in bundle.variants:
+            enc = bundle.graph("encode", v)
+            pool = variant_pool(bundle, base, v)
+            for name in ENCODE_OUTPUTS:
+                got = pool[name].reshape(-1)[t[f"index.{name}"]]
+                worst.add(enc, "max rel err", max_rel(got, t[f"f{k}.encode.{name}"]), "<=", ENCODE_MAX_REL, name)
             if f"f{k}.{v}.loss" not in t:
                 continue
             pt_file, step_file, pred_file = (bundle.graph(r, v) for r in ("proxy_target", "adapt_step", "predict"))
@@ -227,7 +234,8 @@ def fd_checks(bundle: Bundle, directions: int = FD_DIRECTIONS, seed: int = 0) ->
     checks = []
     for v in bundle.variants:
         step_file = bundle.graph("adapt_step", v)
-        pv = {**pool, **run(bundle, bundle.graph("proxy_target", v), pool)}
+        pv = variant_pool(bundle, pool, v)
+        pv.update(run(bundle, bundle.graph("proxy_target", v), pv))
         base = run(bundle, step_file, pv)
         groups = [("grad_adapted_feature", ["adapted_feature"])]
         if bundle.bn_params(v):

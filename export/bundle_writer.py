@@ -31,9 +31,10 @@ from proxytta_edge.edge_runtime.methods import method_table
 from .model import EdgeDC, count_parameters, to_tensors
 from .onnx_export import (GraphSpec, adapt_step_spec, bn_param_names, bn_stat_values, bn_values, encode_spec,
                           export_graph, null_feature, predict_spec, proxy_target_spec, run_spec, variant_model)
+from .hoist import hoist_into_encode, hoist_reusing
 from .ort_forms import INT8_ORT_PASSES, ort_friendly
 from .proxy import ProxyHeads
-from .reduced_precision import (DEFAULT_MAX_REL_CHANGE, adapter_outputs, fold_batchnorms, predict_mae_mm, refusal,
+from .reduced_precision import (DEFAULT_MAX_REL_CHANGE, adapter_outputs, predict_mae_mm, refusal,
                                 to_fp16, to_int8)
 
 PARITY_FORMAT = "proxytta-parity/1"
@@ -236,19 +237,24 @@ def _reduced_precision(staging: Path, ref: _Reference, model: EdgeDC, frames: li
     import onnx
 
     enc = ort_session(str(staging / graph_file("encode", "fast")))
+    encode = onnx.load(str(staging / graph_file("encode", "fast")))
 
-    def feeds(fs: list) -> list[dict[str, np.ndarray]]:
-        encoded = [dict(zip(ENCODE_OUTPUTS, enc.run(None, {"rgb": to_tensors(f.rgb, f.sparse)[0].numpy(),
-                                                           "sparse": f.sparse[None, None].astype(np.float32)})))
+    names = [o.name for o in enc.get_outputs()]
+
+    def feeds(fs: list, everything: bool = False) -> list[dict[str, np.ndarray]]:
+        """Predict's inputs on frames (`everything`: with the hoisted tensors the float32 predict reads)."""
+        encoded = [dict(zip(names, enc.run(None, {"rgb": to_tensors(f.rgb, f.sparse)[0].numpy(),
+                                                  "sparse": f.sparse[None, None].astype(np.float32)})))
                    for f in fs]
         adapted = adapter_outputs(model, [e["image_feature"] for e in encoded])
-        return [{"adapted_feature": a, **{n: e[n] for n in PREDICT_INPUTS[1:]}} for a, e in zip(adapted, encoded)]
+        keep = [n for n in names if n != "image_feature"] if everything else PREDICT_INPUTS[1:]
+        return [{"adapted_feature": a, **{n: e[n] for n in keep}} for a, e in zip(adapted, encoded)]
 
-    eval_feeds, gts = feeds(frames), [f.gt for f in frames]
+    eval_feeds, gts = feeds(frames, everything=True), [f.gt for f in frames]
     profile = model.profile.to_dict()
     fp32 = ort_session(str(staging / graph_file("predict", "fast")))
     mae32 = predict_mae_mm(fp32, eval_feeds, gts, profile)
-    raw = export_graph(predict_spec(fold_batchnorms(model), "fast", ref.pool0), opset, ort_forms=False)
+    raw = export_graph(predict_spec(model, "fast", ref.pool0), opset, ort_forms=False)
     protos, figures = {}, {}
     for kind, wanted in (("fp16", fp16), ("int8", int8)):
         if not wanted:
@@ -257,7 +263,11 @@ def _reduced_precision(staging: Path, ref: _Reference, model: EdgeDC, frames: li
         # would be rounded to uint8 on its own
         folded = ort_friendly(onnx.ModelProto.FromString(raw.SerializeToString()),
                               None if kind == "fp16" else INT8_ORT_PASSES)
-        proto = to_fp16(folded) if kind == "fp16" else to_int8(folded, feeds(calib))
+        folded = onnx.shape_inference.infer_shapes(folded, strict_mode=True)
+        hoist_reusing(encode, folded, ENCODE_OUTPUTS)  # what encode computes anyway is not done twice
+        inputs = [i.name for i in folded.graph.input]
+        proto = (to_fp16(folded) if kind == "fp16" else
+                 to_int8(folded, [{n: f[n] for n in inputs} for f in feeds(calib, everything=True)]))
         stamp(proto, {**stamp_props, "graph_role": f"predict_{kind}", "variant": "fast"})
         name = graph_file(f"predict_{kind}", "fast")
         _save_onnx(proto, staging / name)
@@ -343,11 +353,18 @@ def export_bundle(model: EdgeDC, heads: ProxyHeads | None, height: int, width: i
         protos: dict[str, Any] = {}
         for spec in ref.all_specs:
             step(spec.file)
-            proto = export_graph(spec, opset)
-            stamp(proto, {**props, "graph_role": spec.role, "variant": "shared" if spec.role == "encode" else spec.variant})
-            _save_onnx(proto, staging / spec.file)
-            protos[spec.file] = proto
+            protos[spec.file] = export_graph(spec, opset)
             bar.update()
+        step("hoist")
+        base_encode = protos.pop(ref.encode.file)
+        roles = {s.file: (s.role, v) for v in variants for s in ref.specs[v]}
+        for v in variants:  # each variant's encode also does its per-step graphs' frame-invariant work
+            name = graph_file("encode", v)
+            protos[name] = hoist_into_encode(base_encode, [protos[s.file] for s in ref.specs[v]], ENCODE_OUTPUTS)
+            roles[name] = ("encode", v)
+        for name, proto in protos.items():
+            stamp(proto, {**props, "graph_role": roles[name][0], "variant": roles[name][1]})
+            _save_onnx(proto, staging / name)
         step("tensors")
         _save_tensors({"null_feature": ref.null_feature.numpy()}, staging / NULL_FEATURE_FILE)
         adapter = {f"adapter.{k}": v.detach().contiguous().numpy() for k, v in model.adapter.state_dict().items()}

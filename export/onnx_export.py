@@ -29,6 +29,7 @@ from typing import Callable, Iterator
 import torch
 import torch.nn as nn
 from torch.func import functional_call
+from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from proxytta_edge.edge_runtime.bundle import (ADAPT_INPUTS, ADAPT_OUTPUTS, BN_ALPHA, BN_BATCH_PREFIX, BN_PREFIX, ENCODE_INPUTS,
                                  ENCODE_OUTPUTS, GRAD_BN_PREFIX, PREDICT_INPUTS, PREDICT_OUTPUTS, PROXY_INPUTS,
@@ -75,6 +76,26 @@ def variant_model(model: EdgeDC, variant: str) -> EdgeDC:
     elif variant != "fast":
         raise ValueError(f"unknown variant '{variant}' (fast or full)")
     return m
+
+
+def fold_batchnorms(model: EdgeDC) -> EdgeDC:
+    """An eval copy in which every (Conv|ConvTranspose, BatchNorm2d) pair inside a Sequential is one conv."""
+    m = copy.deepcopy(model).eval().requires_grad_(False)
+    for seq in [mod for mod in m.modules() if isinstance(mod, nn.Sequential)]:
+        for i in range(len(seq) - 1):
+            conv, bn = seq[i], seq[i + 1]
+            if isinstance(conv, (nn.Conv2d, nn.ConvTranspose2d)) and isinstance(bn, nn.BatchNorm2d):
+                seq[i] = fuse_conv_bn_eval(conv, bn, transpose=isinstance(conv, nn.ConvTranspose2d))
+                seq[i + 1] = nn.Identity()
+    return m
+
+
+def graph_model(model: EdgeDC, variant: str) -> EdgeDC:
+    """The model a variant's proxy_target / adapt_step / predict graph is traced from: the fast variant's frozen
+    BatchNorms folded into their convs (onnxruntime fuses them at load anyway), so that all three hold the same conv
+    weights and the frame-invariant work they share is computed once, in encode (export/hoist.py)."""
+    m = variant_model(model, variant)
+    return fold_batchnorms(m) if variant == "fast" else m
 
 
 def bn_param_names(model: EdgeDC, only: set[str] | None = None) -> list[str]:
@@ -161,7 +182,7 @@ def encode_spec(model: EdgeDC, pool: dict[str, torch.Tensor]) -> GraphSpec:
 
 def proxy_target_spec(model: EdgeDC, heads: ProxyHeads, variant: str, pool: dict[str, torch.Tensor]) -> GraphSpec:
     """(a_null, d4, d8[, the BN affine the proxy path uses]) → p_t."""
-    m = variant_model(model, variant)
+    m = graph_model(model, variant)
     h = copy.deepcopy(heads).eval().requires_grad_(False)
     names, alpha = [], []
     if variant == "full":
@@ -179,7 +200,7 @@ def proxy_target_spec(model: EdgeDC, heads: ProxyHeads, variant: str, pool: dict
 
 def adapt_step_spec(model: EdgeDC, heads: ProxyHeads, variant: str, pool: dict[str, torch.Tensor]) -> GraphSpec:
     """(a, features, loss constants, p_t, loss weights[, BN affine]) → loss, terms, depth, dL/da[, dL/dBN]."""
-    m = variant_model(model, variant)
+    m = graph_model(model, variant)
     h = copy.deepcopy(heads).eval().requires_grad_(False)
     full = variant == "full"
     names, stats = _full_inputs(m) if full else ([], [])
@@ -204,7 +225,7 @@ def adapt_step_spec(model: EdgeDC, heads: ProxyHeads, variant: str, pool: dict[s
 
 def predict_spec(model: EdgeDC, variant: str, pool: dict[str, torch.Tensor]) -> GraphSpec:
     """(a, features[, BN affine]) → depth."""
-    m = variant_model(model, variant)
+    m = graph_model(model, variant)
     full = variant == "full"
     names = sum(_full_inputs(m), []) if full else []
     call = _Call(m)

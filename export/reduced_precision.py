@@ -16,24 +16,11 @@ from typing import Any, Iterable
 
 import numpy as np
 import torch
-import torch.nn as nn
-from torch.nn.utils.fusion import fuse_conv_bn_eval
 
+from proxytta_edge.edge_runtime.bundle import feeds_for
 from proxytta_edge.edge_runtime.metrics import depth_metrics, mean_metrics
 
 from .model import EdgeDC
-
-
-def fold_batchnorms(model: EdgeDC) -> EdgeDC:
-    """An eval copy in which every (Conv|ConvTranspose, BatchNorm2d) pair inside a Sequential is one conv."""
-    m = copy.deepcopy(model).eval().requires_grad_(False)
-    for seq in [mod for mod in m.modules() if isinstance(mod, nn.Sequential)]:
-        for i in range(len(seq) - 1):
-            conv, bn = seq[i], seq[i + 1]
-            if isinstance(conv, (nn.Conv2d, nn.ConvTranspose2d)) and isinstance(bn, nn.BatchNorm2d):
-                seq[i] = fuse_conv_bn_eval(conv, bn, transpose=isinstance(conv, nn.ConvTranspose2d))
-                seq[i + 1] = nn.Identity()
-    return m
 
 
 def to_fp16(proto: Any) -> Any:
@@ -155,7 +142,7 @@ def predict_mae_mm(session: Any, feeds: Iterable[dict[str, np.ndarray]], gts: It
     for feed, gt in zip(feeds, gts):
         if gt is None:
             continue
-        depth = session.run(["depth"], feed)[0]
+        depth = session.run(["depth"], feeds_for(session, feed))[0]
         rows.append(depth_metrics(depth[0, 0], gt, profile["eval_min"], profile["eval_max"], profile["bottom_crop"]))
     if not any(r is not None for r in rows):
         return None

@@ -50,7 +50,9 @@ def test_load_bundle_reads_everything(bundle_dir: Path):
     assert b.null_feature.shape == (1, 8, H // 4, W // 4)
     sess = b.session(b.graph("predict", "fast"), threads=1)
     assert sess is b.session("predict.onnx", threads=1)  # cached
-    assert [i.name for i in sess.get_inputs()] == ["adapted_feature", "d2", "d4", "d8", "z_in"]
+    names = [i.name for i in sess.get_inputs()]  # the contract's inputs, then what encode computes for it
+    assert names[:5] == ["adapted_feature", "d2", "d4", "d8", "z_in"]
+    assert names[5:] and all(n.startswith("hoisted.") for n in names[5:])
     props = {p.key: p.value for p in onnx.load(str(bundle_dir / "predict_int8.onnx")).metadata_props}
     assert props["schema"] == SCHEMA and props["graph_role"] == "predict_int8" and props["profile"] == "indoor"
     with pytest.raises(BundleError, match="variant 'full' not exported"):

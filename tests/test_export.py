@@ -46,6 +46,7 @@ def test_export_passes_verify(exported, capsys):
     assert m["variants"]["fast"]["graphs"] == {"encode": "encode.onnx", "proxy_target": "proxy_target.onnx",
                                                "adapt_step": "adapt_step.onnx", "predict": "predict.onnx"}
     assert m["variants"]["full"]["graphs"]["adapt_step"] == "adapt_step_full.onnx"
+    assert m["variants"]["full"]["graphs"]["encode"] == "encode_full.onnx"
     assert len(m["variants"]["full"]["bn_params"]) == 2 * len(model.decoder_batchnorms())
     assert m["parity"]["ok"] and m["parity"]["adapt_step_full.onnx"]["grad_adapted_feature cosine"] >= 0.9999
     checks = verify(path)
@@ -61,14 +62,17 @@ def test_graph_io_follows_the_contract(exported):
     path, m, model, _ = exported
     g = m["graphs"]
     names = lambda f, kind: [e["name"] for e in g[f][kind]]  # noqa: E731
-    assert names("encode.onnx", "outputs") == list(ENCODE_OUTPUTS)
+    for encode in ("encode.onnx", "encode_full.onnx"):  # the contract's outputs, then the hoisted tensors
+        assert names(encode, "outputs")[:len(ENCODE_OUTPUTS)] == list(ENCODE_OUTPUTS)
+        assert all(e["role"] == "hoisted" for e in g[encode]["outputs"][len(ENCODE_OUTPUTS):])
     step = names("adapt_step_full.onnx", "inputs")
     assert step[:14] == ["adapted_feature", "d2", "d4", "d8", "z_in", "z", "z_valid", "edge_wx", "edge_wy", "p_t",
                          "w_z", "w_sm", "w_proxy", "proxy_cutoff"]
     n_bn = len(m["variants"]["full"]["bn_params"])
     assert step[14:14 + n_bn] == m["variants"]["full"]["bn_params"]
     # then the stream BN inputs: running statistics of every decoder BN and the frame-statistics weight
-    assert [e["role"] for e in g["adapt_step_full.onnx"]["inputs"][14 + n_bn:]] == ["bn_statistics"] * n_bn + ["bn_alpha"]
+    assert [e["role"] for e in g["adapt_step_full.onnx"]["inputs"][14 + n_bn:]
+            if e["role"] != "hoisted"] == ["bn_statistics"] * n_bn + ["bn_alpha"]
     assert names("adapt_step_full.onnx", "outputs")[-n_bn:] == names("predict_full.onnx", "outputs")[1:]
     assert all(e["shape"] == [] for e in g["adapt_step.onnx"]["inputs"] if e["role"] == "loss_weight")
     assert names("adapt_step.onnx", "outputs") == ["loss", "loss_z", "loss_sm", "loss_proxy", "depth",
@@ -80,11 +84,36 @@ def test_graph_io_follows_the_contract(exported):
     assert props["variant"] == "full" and props["graph_role"] == "adapt_step" and props["input_size"] == f"{H}x{W}"
 
 
+def test_frame_invariant_work_is_done_once_per_frame_in_encode(exported):
+    """No per-step graph convolves an encode output any more (the depth halves of the fusion convs, the z_in half of
+    the head moved into encode); each variant's encode computes exactly the hoisted tensors its graphs read, each
+    once (the fast graphs share their folded weights, so predict, proxy_target and adapt_step read the same ones)."""
+    path, m, _, _ = exported
+    frame = {"d2", "d4", "d8", "z_in", "z", "z_valid", "edge_wx", "edge_wy"}
+    for v, spec in m["variants"].items():
+        graphs = spec["graphs"]
+        read = set()
+        for role in ("proxy_target", "adapt_step", "predict"):
+            model = onnx.load(str(path / graphs[role]))
+            assert not [n.name for n in model.graph.node if n.op_type == "Conv" and n.input[0] in frame], role
+            hoisted = [i.name for i in model.graph.input if i.name.startswith("hoisted.")]
+            assert hoisted, role
+            read |= set(hoisted)
+        encode = onnx.load(str(path / graphs["encode"]))
+        made = [o.name for o in encode.graph.output if o.name.startswith("hoisted.")]
+        assert sorted(made) == sorted(read) and len(set(made)) == len(made)
+    fast = m["variants"]["fast"]["graphs"]
+    pred = {i["name"] for i in m["graphs"][fast["predict"]]["inputs"] if i["role"] == "hoisted"}
+    step = {i["name"] for i in m["graphs"][fast["adapt_step"]]["inputs"] if i["role"] == "hoisted"}
+    assert pred <= step  # adapt_step reads predict's tensors too (plus per-frame loss sums)
+
+
 def _ort_parameter_gradients(bundle, model, variant: str, spec, frame_rgb: np.ndarray, sparse: np.ndarray):
     """The device's split: ORT encode → torch adapter → ORT proxy_target / adapt_step → a.backward(grad_a)."""
     adapter = copy.deepcopy(model.adapter).eval()
     pool = {"rgb": rgb_to_input(frame_rgb), "sparse": sparse[None, None].astype(np.float32)}
-    pool.update(dict(zip(ENCODE_OUTPUTS, bundle.session("encode.onnx").run(None, pool))))
+    enc = bundle.session(bundle.graph("encode", variant))
+    pool.update(dict(zip([o.name for o in enc.get_outputs()], enc.run(None, pool))))
     with torch.no_grad():
         pool["adapted_null_feature"] = adapter(torch.from_numpy(bundle.null_feature)).numpy()
     a = adapter(torch.from_numpy(pool["image_feature"]))

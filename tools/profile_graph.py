@@ -43,7 +43,7 @@ def graph_feeds(bundle, variant: str, role: str, rgb: np.ndarray, sparse: np.nda
     with torch.no_grad():
         a = layer(torch.from_numpy(enc["image_feature"])).numpy()
         a_null = layer(torch.from_numpy(np.ascontiguousarray(bundle.null_feature))).numpy()
-    pool = {"adapted_feature": a, "adapted_null_feature": a_null, **{k: enc[k] for k in FEATURES + LOSS_CONSTANTS},
+    pool = {"adapted_feature": a, "adapted_null_feature": a_null, **{k: v for k, v in enc.items() if k != "image_feature"},
             "rgb": rgb_to_input(rgb), "sparse": sparse_to_input(sparse),
             "w_z": np.array(1.0, np.float32), "w_sm": np.array(0.8, np.float32),
             "w_proxy": np.array(0.4, np.float32), "proxy_cutoff": np.array(0.0, np.float32)}

@@ -65,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     from proxytta_edge.edge_runtime.bundle import load_bundle
     from proxytta_edge.export.model import load_model
     from proxytta_edge.export.onnx_export import export_graph, predict_spec
-    from proxytta_edge.export.reduced_precision import fold_batchnorms, predict_mae_mm, to_fp16, to_int8
+    from proxytta_edge.export.reduced_precision import predict_mae_mm, to_fp16, to_int8
 
     p = argparse.ArgumentParser(prog="python tools/quant_study.py")
     p.add_argument("--model", default="models/default")
@@ -83,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     calib, _ = feeds_of(bundle, model, args.calib)
     evals = {k: feeds_of(bundle, model, uri) for k, uri in EVAL.items()}
     pool = {k: torch.from_numpy(v) for k, v in calib[0].items()}
-    folded = export_graph(predict_spec(fold_batchnorms(model), "fast", pool))
+    folded = export_graph(predict_spec(model, "fast", pool))
 
     def session(proto):
         opts = ort.SessionOptions()
