@@ -136,6 +136,64 @@ def matmul_peak_gflops(threads: int | None, n: int = 2048, repeats: int = 7) -> 
     return 2 * n**3 / best / 1e9
 
 
+def graph_feeds(bundle: Any, variant: str, role: str, rgb: np.ndarray, sparse: np.ndarray) -> dict[str, np.ndarray]:
+    """The inputs `role` gets in the engine on this frame, with the source adaptation layer and BN affine."""
+    import torch
+
+    from .bundle import rgb_to_input, sparse_to_input
+    from .layer import make_adaptation_layer
+
+    m = bundle.manifest
+    graphs = m["variants"][variant]["graphs"]
+    enc_sess = bundle.session(graphs["encode"])
+    enc = dict(zip([o.name for o in enc_sess.get_outputs()],
+                   enc_sess.run(None, {"rgb": rgb_to_input(rgb), "sparse": sparse_to_input(sparse)})))
+    state = bundle.adapter_state()
+    layer = make_adaptation_layer(m["adapter"]["kind"], m["adapter"]["channels"]).eval()
+    layer.load_state_dict({k[len("adapter."):]: torch.from_numpy(v.copy()) for k, v in state.items()
+                           if k.startswith("adapter.")})
+    with torch.no_grad():
+        a = layer(torch.from_numpy(enc["image_feature"])).numpy()
+        a_null = layer(torch.from_numpy(np.ascontiguousarray(bundle.null_feature))).numpy()
+    features = {k: v for k, v in enc.items() if k != "image_feature"}  # hoisted tensors too
+    pool = {"adapted_feature": a, "adapted_null_feature": a_null, **features,
+            "rgb": rgb_to_input(rgb), "sparse": sparse_to_input(sparse),
+            "w_z": np.array(1.0, np.float32), "w_sm": np.array(0.8, np.float32),
+            "w_proxy": np.array(0.4, np.float32), "proxy_cutoff": np.array(0.0, np.float32)}
+    pool.update({n: state[n] for n in m["variants"][variant].get("bn_params", [])})
+    if role == "adapt_step":
+        pt = bundle.session(graphs["proxy_target"])
+        pool["p_t"] = pt.run(None, {i.name: pool[i.name] for i in pt.get_inputs()})[0]
+    sess = bundle.session(graphs[role])
+    return {i.name: pool[i.name] for i in sess.get_inputs()}
+
+
+def paired_share_of_peak(session: Any, feeds: dict[str, np.ndarray], gflop: float, threads: int,
+                         rounds: int = 15, runs: int = 3, settle_s: float = 0.1) -> dict[str, float]:
+    """A graph's achieved GFLOP/s as a share of the matmul peak measured right beside it: each round takes a peak
+    sample (best of 3 matmuls) and the graph's best of `runs`, in turn, with a settle gap between them (neither
+    starts while the other's threads still spin); the share is that of the two medians, with the rounds' range. On a machine whose peak moves by 2× within minutes (a shared VM)
+    a ratio of neighbours is the figure; one peak taken minutes away from the graph is not."""
+    shares, graph_ms, peaks = [], [], []
+    session.run(None, feeds)  # warm
+    for _ in range(rounds):
+        peaks.append(matmul_peak_gflops(threads, repeats=3))
+        time.sleep(settle_s)
+        best = float("inf")
+        for _ in range(runs):
+            t = time.perf_counter()
+            session.run(None, feeds)
+            best = min(best, time.perf_counter() - t)
+        time.sleep(settle_s)
+        graph_ms.append(1000.0 * best)
+        shares.append(gflop / best / peaks[-1])
+    # the share of the medians (the median of the rounds' ratios moved more between runs: 43–55 %)
+    share = gflop / (np.median(graph_ms) / 1000.0) / np.median(peaks)
+    return {"share": float(share), "share_min": float(min(shares)), "share_max": float(max(shares)),
+            "graph_ms_median": float(np.median(graph_ms)), "peak_gflops_median": float(np.median(peaks)),
+            "rounds": rounds}
+
+
 def peak_rss_mb() -> float:
     """This process's peak resident memory. Linux: VmHWM of /proc/self/status, which starts afresh at exec;
     getrusage's ru_maxrss does not (a child started by a big parent reports the parent's peak)."""

@@ -372,7 +372,8 @@ class Engine:
             # on tum_fr1_rpy_late for every adapting method, whatever its lr)
             enc = dict(zip(self._encode_outputs, self.encode.run(None, {"rgb": rgb_to_input(rgb),
                                                                          "sparse": sparse_to_input(sparse)})))
-            depth = self._predict(torch.from_numpy(enc["image_feature"]), {k: enc[k] for k in self._feature_names})[0][0, 0]
+            feats = {k: enc[k] for k in self._feature_names}
+            depth = self._predict(torch.from_numpy(enc["image_feature"]), feats)[0][0, 0]
             timings["monitor"] = _ms(t)
         self.stats.frames += 1
         self.stats.steps += steps

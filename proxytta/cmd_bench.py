@@ -4,7 +4,10 @@ threads, alternating frame by frame (and which side goes first) so machine drift
 Per method and prediction mode: per-frame latency (median, p95) and stages of both sides, the speed-up
 (reference / runtime, medians), the MAE of both on the frames' ground truth, the work per frame counted from the
 ONNX graphs (conv and matmul FLOPs) and the runtime's achieved GFLOP/s, the adapt step's share of the machine's
-measured peak (a 2048² float32 matmul with the same threads, sampled before and after the rows, the best kept);
+measured peak (a 2048² float32 matmul with the same threads, sampled before and after the rows, the best kept),
+and for the headline row the same share paired: the adapt step graph alone and a peak sample in turn, 15 rounds,
+the share of the medians (edge_runtime.bench.paired_share_of_peak; the peak of this VM moves by 2× within
+minutes, so a ratio of neighbours is the figure to read);
 then, from a runtime-only subprocess (no torch reference, no exporter), its peak resident memory and its start-up
 time (bundle load → first prediction).
 
@@ -119,7 +122,8 @@ def run(args: argparse.Namespace) -> int:
 
     from proxytta_edge.adapters import open_source
     from proxytta_edge.adapters.errors import KitError
-    from proxytta_edge.edge_runtime.bench import frame_flops, matmul_peak_gflops, save_frames
+    from proxytta_edge.edge_runtime.bench import (frame_flops, graph_feeds, matmul_peak_gflops, paired_share_of_peak,
+                                                  save_frames)
     from proxytta_edge.edge_runtime.bundle import load_bundle
     from proxytta_edge.edge_runtime.engine import Engine
     from proxytta_edge.edge_runtime.methods import methods_from_manifest
@@ -186,6 +190,11 @@ def run(args: argparse.Namespace) -> int:
             if spec.uses_proxy:
                 entry["proxy_target_ms"] = stages.get("proxy_target", 0.0)
                 entry["proxy_target_share"] = entry["proxy_target_ms"] / rt_ms
+            if f"{name}/{mode}" == HEADLINE:
+                feeds = graph_feeds(bundle, spec.variant, "adapt_step", frames[0].rgb, frames[0].sparse)
+                step = bundle.session(bundle.graph("adapt_step", spec.variant), threads=args.threads)
+                entry["adapt_step_paired"] = paired_share_of_peak(step, feeds, fl["adapt_step_gflop"], args.threads,
+                                                                  settle_s=SETTLE_S)
         results[f"{name}/{mode}"] = entry
 
     with tempfile.TemporaryDirectory(prefix="proxytta-bench-") as tmp:
@@ -210,6 +219,7 @@ def run(args: argparse.Namespace) -> int:
                "import_ms": headline_worker["import_ms"], "mae_rel_diff": main["mae_rel_diff"], "peak_gflops": peak,
                "peak_gflops_samples": peaks,
                "adapt_step_share_of_peak": main.get("adapt_step_share_of_peak"),
+               "adapt_step_paired": main.get("adapt_step_paired"),
                "frame_share_of_peak": main["achieved_share_of_peak"],
                "proxy_target_ms": main.get("proxy_target_ms"), "headline": HEADLINE
                if HEADLINE in results else next(iter(results)), "threads": args.threads,
@@ -253,8 +263,9 @@ def _parse_sizes(text: str) -> list[tuple[int, int]]:
 
 def _precision_rows(args: argparse.Namespace, bundle, table: dict, frames: list) -> dict[str, dict]:
     """Each reduced-precision predict graph of the bundle against float32, alternating per frame on the bench
-    frames (encode + predict, no adaptation): predict ms, the speed-up, the MAE change on the frames' ground truth,
-    and the change export measured on its parity frames."""
+    frames (encode + predict, no adaptation): frame and predict ms, the speed-up per frame (encode computes part of
+    the float32 predict's work, export/hoist.py, so the frame is the fair unit), the MAE change on the frames'
+    ground truth, and the change export measured on its parity frames."""
     from proxytta_edge.edge_runtime.engine import Engine
     from proxytta_edge.edge_runtime.metrics import depth_metrics
 
@@ -271,12 +282,15 @@ def _precision_rows(args: argparse.Namespace, bundle, table: dict, frames: list)
                 res = engines[p].process(f.rgb, f.sparse, k)
                 if k >= args.warmup:
                     met = depth_metrics(res.depth, f.gt, prof["eval_min"], prof["eval_max"], prof.get("bottom_crop"))
-                    rows[p].append((res.timings_ms["predict"], met["mae_mm"] if met else np.nan))
+                    rows[p].append((res.timings_ms["predict"], met["mae_mm"] if met else np.nan,
+                                    res.timings_ms["total"]))
         ms = {p: float(np.median([r[0] for r in rs])) for p, rs in rows.items()}
+        frame = {p: float(np.median([r[2] for r in rs])) for p, rs in rows.items()}
         mae = {p: float(np.nanmean([r[1] for r in rs])) if any(np.isfinite(r[1]) for r in rs) else None
                for p, rs in rows.items()}
         export_fig = bundle.manifest.get("reduced_precision", {}).get(kind, {})
-        out[kind] = {"predict_ms": ms[kind], "predict_ms_fp32": ms["fp32"], "speedup": ms["fp32"] / ms[kind],
+        out[kind] = {"predict_ms": ms[kind], "predict_ms_fp32": ms["fp32"], "frame_ms": frame[kind],
+                     "frame_ms_fp32": frame["fp32"], "speedup": frame["fp32"] / frame[kind],
                      "mae_mm": mae[kind], "mae_mm_fp32": mae["fp32"],
                      "mae_rel_change": (mae[kind] - mae["fp32"]) / mae["fp32"] if mae[kind] and mae["fp32"] else None,
                      "export_rel_change": export_fig.get("rel_change"), "export_data": export_fig.get("data")}
@@ -371,6 +385,12 @@ def _print_table(args: argparse.Namespace, bundle, results: dict, workers: dict,
             print(f"  {key:<34} {e['adapt_step_ms']:.1f} ms, {e['gflop']['adapt_step_gflop']:.2f} GFLOP, "
                   f"{e['adapt_step_gflops']:.1f} GFLOP/s = {100 * e['adapt_step_share_of_peak']:.0f} % of peak; "
                   f"whole frame {100 * e['achieved_share_of_peak']:.0f} %")
+        if "adapt_step_paired" in e:
+            pr = e["adapt_step_paired"]
+            print(f"  {key:<34} paired: the graph alone and a matmul sample in turn, {pr['rounds']} rounds: "
+                  f"{pr['graph_ms_median']:.1f} ms at a {pr['peak_gflops_median']:.0f} GFLOP/s peak, "
+                  f"{100 * pr['share']:.0f} % of peak (rounds {100 * pr['share_min']:.0f}–"
+                  f"{100 * pr['share_max']:.0f} %)")
     proxy = [(k, e) for k, e in results.items() if "proxy_target_ms" in e]
     if proxy:
         print("proxy target (layer on the stored null feature + proxy_target graph, every inner step):")
@@ -394,5 +414,5 @@ def _print_table(args: argparse.Namespace, bundle, results: dict, workers: dict,
             rel = f"{100 * r['mae_rel_change']:+.2f} %" if r["mae_rel_change"] is not None else "n/a"
             exp = (f"; at export {100 * r['export_rel_change']:+.2f} % on {r['export_data']}"
                    if r["export_rel_change"] is not None else "")
-            print(f"  {kind:<5} predict {r['predict_ms']:.1f} ms vs {r['predict_ms_fp32']:.1f} ms = {r['speedup']:.2f}×, "
-                  f"MAE {rel} on these frames{exp}")
+            print(f"  {kind:<5} frame {r['frame_ms']:.1f} ms vs {r['frame_ms_fp32']:.1f} ms = {r['speedup']:.2f}× "
+                  f"(predict {r['predict_ms']:.1f} vs {r['predict_ms_fp32']:.1f}), MAE {rel} on these frames{exp}")

@@ -112,6 +112,12 @@ def test_bench_command_smoke(tiny_bundle, tiny_model_dir, capsys):
     # sampled before and after the timed rows, the best kept (one short sample can catch a slow moment)
     assert len(result["peak_gflops_samples"]) == 2 and result["peak_gflops"] == max(result["peak_gflops_samples"])
     fast = result["methods"]["proxytta-fast/adapt-then-predict"]
+    # and paired: the adapt step graph beside a peak sample, round by round (the headline row only)
+    paired = result["adapt_step_paired"]
+    assert paired["rounds"] == 15 and 0 < paired["share_min"] <= paired["share_max"] and paired["share"] > 0
+    assert paired["share"] == pytest.approx(fast["gflop"]["adapt_step_gflop"] / (paired["graph_ms_median"] / 1000)
+                                            / paired["peak_gflops_median"])
+    assert paired["graph_ms_median"] > 0 and paired["peak_gflops_median"] > 0.1 and "paired" in text
     assert set(fast["runtime"]["stages_ms"]) == set(STAGES)  # every stage of the engine, proxy target included
     assert fast["runtime"]["stages_ms"]["adapt_step"] > 0 and fast["gflop_per_frame"] > 0
     # the same frames give the same accuracy on every side (the compiled reference runs the same loop: its

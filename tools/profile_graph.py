@@ -22,37 +22,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from proxytta_edge.edge_runtime.bundle import FEATURES, LOSS_CONSTANTS, _OPT_LEVELS, load_bundle, rgb_to_input, sparse_to_input  # noqa: E402
-
-
-def graph_feeds(bundle, variant: str, role: str, rgb: np.ndarray, sparse: np.ndarray) -> dict[str, np.ndarray]:
-    """The inputs `role` gets in the engine on this frame, with the source adaptation layer and BN affine."""
-    import torch
-
-    from proxytta_edge.edge_runtime.layer import make_adaptation_layer
-
-    m = bundle.manifest
-    graphs = m["variants"][variant]["graphs"]
-    enc_sess = bundle.session(graphs["encode"])
-    enc = dict(zip([o.name for o in enc_sess.get_outputs()],
-                   enc_sess.run(None, {"rgb": rgb_to_input(rgb), "sparse": sparse_to_input(sparse)})))
-    state = bundle.adapter_state()
-    layer = make_adaptation_layer(m["adapter"]["kind"], m["adapter"]["channels"]).eval()
-    layer.load_state_dict({k[len("adapter."):]: torch.from_numpy(v.copy()) for k, v in state.items()
-                           if k.startswith("adapter.")})
-    with torch.no_grad():
-        a = layer(torch.from_numpy(enc["image_feature"])).numpy()
-        a_null = layer(torch.from_numpy(np.ascontiguousarray(bundle.null_feature))).numpy()
-    pool = {"adapted_feature": a, "adapted_null_feature": a_null, **{k: v for k, v in enc.items() if k != "image_feature"},
-            "rgb": rgb_to_input(rgb), "sparse": sparse_to_input(sparse),
-            "w_z": np.array(1.0, np.float32), "w_sm": np.array(0.8, np.float32),
-            "w_proxy": np.array(0.4, np.float32), "proxy_cutoff": np.array(0.0, np.float32)}
-    pool.update({n: state[n] for n in m["variants"][variant].get("bn_params", [])})
-    if role == "adapt_step":
-        pt = bundle.session(graphs["proxy_target"])
-        pool["p_t"] = pt.run(None, {i.name: pool[i.name] for i in pt.get_inputs()})[0]
-    sess = bundle.session(graphs[role])
-    return {i.name: pool[i.name] for i in sess.get_inputs()}
+from proxytta_edge.edge_runtime.bench import graph_feeds  # noqa: E402,F401 (ab_graphs imports it from here)
+from proxytta_edge.edge_runtime.bundle import _OPT_LEVELS, load_bundle  # noqa: E402
 
 
 def profile(path: Path, feeds: dict[str, np.ndarray], runs: int, threads: int, opt_level: str) -> dict:
