@@ -160,7 +160,7 @@ def graph_feeds(bundle: Any, variant: str, role: str, rgb: np.ndarray, sparse: n
             "rgb": rgb_to_input(rgb), "sparse": sparse_to_input(sparse),
             "w_z": np.array(1.0, np.float32), "w_sm": np.array(0.8, np.float32),
             "w_proxy": np.array(0.4, np.float32), "proxy_cutoff": np.array(0.0, np.float32)}
-    pool.update({n: state[n] for n in m["variants"][variant].get("bn_params", [])})
+    pool.update({k: v for k, v in state.items() if k.startswith("bn.")})  # full: BN affine, statistics, alpha
     if role == "adapt_step":
         pt = bundle.session(graphs["proxy_target"])
         pool["p_t"] = pt.run(None, {i.name: pool[i.name] for i in pt.get_inputs()})[0]
