@@ -18,7 +18,6 @@ from typing import Iterable
 from proxytta_edge.edge_runtime.bundle import HOISTED_PREFIX
 
 HASH_CHARS = 16
-_STATIC_OPS = ("Constant", "Shape", "Size")  # shapes are static in a bundle: onnxruntime folds these at load
 
 
 def hoist_into_encode(encode: "onnx.ModelProto", graphs: Iterable["onnx.ModelProto"],  # noqa: F821
@@ -76,7 +75,7 @@ def _hoist_one(model: "onnx.ModelProto", frame: set[str]) -> _Moved:  # noqa: F8
     invariant = []
     for node in g.node:
         ins = [i for i in node.input if i]
-        if node.op_type in _STATIC_OPS or (ins and all(i in static for i in ins)):
+        if node.op_type == "Constant" or (ins and all(i in static for i in ins)):
             static.update(node.output)
         elif ins and all(i in static or i in invariant_out for i in ins) and not _has_subgraph(node):
             invariant.append(node)
