@@ -140,7 +140,7 @@ def graph_feeds(bundle: Any, variant: str, role: str, rgb: np.ndarray, sparse: n
     """The inputs `role` gets in the engine on this frame, with the source adaptation layer and BN affine."""
     import torch
 
-    from .bundle import rgb_to_input, sparse_to_input
+    from .bundle import feeds_for, rgb_to_input, sparse_to_input
     from .layer import make_adaptation_layer
 
     m = bundle.manifest
@@ -163,17 +163,17 @@ def graph_feeds(bundle: Any, variant: str, role: str, rgb: np.ndarray, sparse: n
     pool.update({k: v for k, v in state.items() if k.startswith("bn.")})  # full: BN affine, statistics, alpha
     if role == "adapt_step":
         pt = bundle.session(graphs["proxy_target"])
-        pool["p_t"] = pt.run(None, {i.name: pool[i.name] for i in pt.get_inputs()})[0]
-    sess = bundle.session(graphs[role])
-    return {i.name: pool[i.name] for i in sess.get_inputs()}
+        pool["p_t"] = pt.run(None, feeds_for(pt, pool))[0]
+    return feeds_for(bundle.session(graphs[role]), pool)
 
 
 def paired_share_of_peak(session: Any, feeds: dict[str, np.ndarray], gflop: float, threads: int,
                          rounds: int = 15, runs: int = 3, settle_s: float = 0.1) -> dict[str, float]:
     """A graph's achieved GFLOP/s as a share of the matmul peak measured right beside it: each round takes a peak
     sample (best of 3 matmuls) and the graph's best of `runs`, in turn, with a settle gap between them (neither
-    starts while the other's threads still spin); the share is that of the two medians, with the rounds' range. On a machine whose peak moves by 2× within minutes (a shared VM)
-    a ratio of neighbours is the figure; one peak taken minutes away from the graph is not."""
+    starts while the other's threads still spin); the share is that of the two medians, with the rounds' range.
+    On a machine whose peak moves by 2× within minutes (a shared VM) a ratio of neighbours is the figure; one peak
+    taken minutes away from the graph is not."""
     shares, graph_ms, peaks = [], [], []
     session.run(None, feeds)  # warm
     for _ in range(rounds):

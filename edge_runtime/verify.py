@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from .bundle import (ENCODE_OUTPUTS, GRAD_BN_PREFIX, LOSS_TERMS, PARITY_FILE, ROLE_HELP, Bundle,
+from .bundle import (ENCODE_OUTPUTS, GRAD_BN_PREFIX, LOSS_TERMS, PARITY_FILE, ROLE_HELP, Bundle, feeds_for,
                      load_bundle, rgb_to_input)
 
 ENCODE_MAX_REL = 1e-4
@@ -92,9 +92,8 @@ def cosine(got: np.ndarray, ref: np.ndarray) -> float:
 def run(bundle: Bundle, graph: str, pool: dict[str, np.ndarray], outputs: list[str] | None = None) -> dict[str, np.ndarray]:
     """Run a graph, feeding each input by name from `pool`."""
     sess = bundle.session(graph, opt_level=PARITY_OPT_LEVEL)
-    feed = {i.name: pool[i.name] for i in sess.get_inputs()}
     names = outputs or [o.name for o in sess.get_outputs()]
-    return dict(zip(names, sess.run(names, feed)))
+    return dict(zip(names, sess.run(names, feeds_for(sess, pool))))
 
 
 # -- structure -----------------------------------------------------------------------------------------------------
@@ -160,7 +159,8 @@ def parity_frames(bundle: Bundle) -> tuple[dict[str, np.ndarray], int]:
 
 
 def base_pool(bundle: Bundle, t: dict[str, np.ndarray], k: int) -> dict[str, np.ndarray]:
-    """Encode outputs (ORT) of stored frame k plus the stored adapter outputs, loss weights and BN values."""
+    """Stored frame k's inputs plus the stored adapter outputs, loss weights and BN values (encode runs per
+    variant, `variant_pool`)."""
     w = t["weights"]
     rgb = t[f"f{k}.rgb"]
     sparse = np.zeros(rgb.shape[0] * rgb.shape[1], np.float32)
@@ -169,7 +169,6 @@ def base_pool(bundle: Bundle, t: dict[str, np.ndarray], k: int) -> dict[str, np.
             "adapted_feature": t[f"f{k}.adapted_feature"], "adapted_null_feature": t["adapted_null_feature"],
             **{n: np.asarray(x, np.float32) for n, x in zip(("w_z", "w_sm", "w_proxy", "proxy_cutoff"), w)}}
     pool.update({k2: v for k2, v in bundle.adapter_state().items() if k2.startswith("bn.")})
-    pool.update(run(bundle, bundle.graph("encode", bundle.variants[0]), pool))
     return pool
 
 
@@ -229,12 +228,11 @@ def fd_checks(bundle: Bundle, directions: int = FD_DIRECTIONS, seed: int = 0) ->
                 **{n: np.asarray(x, np.float32) for n, x in zip(("w_z", "w_sm", "w_proxy", "proxy_cutoff"),
                                                                  (1.0, 1.0, 0.5, 0.0))}}
         pool.update({k: v for k, v in bundle.adapter_state().items() if k.startswith("bn.")})
-        pool.update(run(bundle, bundle.graph("encode", bundle.variants[0]), pool))
-        pool["adapted_feature"] = pool["image_feature"]
     checks = []
     for v in bundle.variants:
         step_file = bundle.graph("adapt_step", v)
         pv = variant_pool(bundle, pool, v)
+        pv.setdefault("adapted_feature", pv["image_feature"])  # no stored frame: the image feature stands in
         pv.update(run(bundle, bundle.graph("proxy_target", v), pv))
         base = run(bundle, step_file, pv)
         groups = [("grad_adapted_feature", ["adapted_feature"])]

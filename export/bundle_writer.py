@@ -24,14 +24,14 @@ import torch
 from proxytta_edge.adapters.atomic import atomic_path, atomic_write_text
 from proxytta_edge.adapters.errors import KitError
 from proxytta_edge.edge_runtime.bundle import (ADAPTER_FILE, BN_PREFIX, ENCODE_OUTPUTS, MANIFEST, NULL_FEATURE_FILE,
-                                               PARITY_FILE, PREDICT_INPUTS, SCHEMA, VARIANTS, graph_file, load_bundle,
+                                               PARITY_FILE, SCHEMA, VARIANTS, graph_file, load_bundle,
                                                ort_session, role_of, sha256_file)
 from proxytta_edge.edge_runtime.methods import method_table
 
+from .hoist import hoist_into_encode, hoist_reusing
 from .model import EdgeDC, count_parameters, to_tensors
 from .onnx_export import (GraphSpec, adapt_step_spec, bn_param_names, bn_stat_values, bn_values, encode_spec,
                           export_graph, null_feature, predict_spec, proxy_target_spec, run_spec, variant_model)
-from .hoist import hoist_into_encode, hoist_reusing
 from .ort_forms import INT8_ORT_PASSES, ort_friendly
 from .proxy import ProxyHeads
 from .reduced_precision import (DEFAULT_MAX_REL_CHANGE, adapter_outputs, predict_mae_mm, refusal,
@@ -236,21 +236,20 @@ def _reduced_precision(staging: Path, ref: _Reference, model: EdgeDC, frames: li
     returns ({file: proto}, manifest 'reduced_precision', which records a refused graph's figures too)."""
     import onnx
 
-    enc = ort_session(str(staging / graph_file("encode", "fast")))
     encode = onnx.load(str(staging / graph_file("encode", "fast")))
-
+    enc = ort_session(encode.SerializeToString())
     names = [o.name for o in enc.get_outputs()]
 
-    def feeds(fs: list, everything: bool = False) -> list[dict[str, np.ndarray]]:
-        """Predict's inputs on frames (`everything`: with the hoisted tensors the float32 predict reads)."""
+    def feeds(fs: list) -> list[dict[str, np.ndarray]]:
+        """Every tensor a predict graph may read on these frames (each session takes its own, feeds_for)."""
         encoded = [dict(zip(names, enc.run(None, {"rgb": to_tensors(f.rgb, f.sparse)[0].numpy(),
                                                   "sparse": f.sparse[None, None].astype(np.float32)})))
                    for f in fs]
         adapted = adapter_outputs(model, [e["image_feature"] for e in encoded])
-        keep = [n for n in names if n != "image_feature"] if everything else PREDICT_INPUTS[1:]
-        return [{"adapted_feature": a, **{n: e[n] for n in keep}} for a, e in zip(adapted, encoded)]
+        return [{"adapted_feature": a, **{n: e[n] for n in names if n != "image_feature"}}
+                for a, e in zip(adapted, encoded)]
 
-    eval_feeds, gts = feeds(frames, everything=True), [f.gt for f in frames]
+    eval_feeds, gts = feeds(frames), [f.gt for f in frames]
     profile = model.profile.to_dict()
     fp32 = ort_session(str(staging / graph_file("predict", "fast")))
     mae32 = predict_mae_mm(fp32, eval_feeds, gts, profile)
@@ -267,7 +266,7 @@ def _reduced_precision(staging: Path, ref: _Reference, model: EdgeDC, frames: li
         hoist_reusing(encode, folded, ENCODE_OUTPUTS)  # what encode computes anyway is not done twice
         inputs = [i.name for i in folded.graph.input]
         proto = (to_fp16(folded) if kind == "fp16" else
-                 to_int8(folded, [{n: f[n] for n in inputs} for f in feeds(calib, everything=True)]))
+                 to_int8(folded, [{n: f[n] for n in inputs} for f in feeds(calib)]))
         stamp(proto, {**stamp_props, "graph_role": f"predict_{kind}", "variant": "fast"})
         name = graph_file(f"predict_{kind}", "fast")
         _save_onnx(proto, staging / name)

@@ -121,7 +121,8 @@ def _hoist_one(model: "onnx.ModelProto", frame: set[str]) -> _Moved:  # noqa: F8
         vi.name = rename[t]
         result.outputs.append(vi)
     # the graph: drop the moved nodes, read the frontier from new inputs, drop what nothing reads any more
-    keep = [n for n in g.node if n.output[0] not in needed or n.output[0] not in moved_set]
+    gone = {id(n) for n in moved}
+    keep = [n for n in g.node if id(n) not in gone]
     for n in keep:
         n.input[:] = [rename[i] if i in frontier else i for i in n.input]
     for o in g.output:
@@ -150,7 +151,8 @@ def _static_values(model: "onnx.ModelProto", names: list[str]) -> dict:  # noqa:
     out = {n: numpy_helper.to_array(inits[n]) for n in dict.fromkeys(names) if n in inits}
     rest = [n for n in dict.fromkeys(names) if n not in inits]
     if rest:
-        nodes = [n for n in g.node if set(n.output) & _ancestors(rest, g.node)]
+        needed = _ancestors(rest, g.node)
+        nodes = [n for n in g.node if set(n.output) & needed]
         types = {vi.name: vi for vi in [*g.value_info, *g.output]}
         sub = helper.make_graph(nodes, "static", [], [types[n] for n in rest],
                                 [inits[i] for n in nodes for i in n.input if i in inits])

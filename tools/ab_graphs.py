@@ -17,8 +17,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from profile_graph import _frame, graph_feeds  # noqa: E402
+from profile_graph import _frame  # noqa: E402
 
+from proxytta_edge.edge_runtime.bench import graph_feeds  # noqa: E402
 from proxytta_edge.edge_runtime.bundle import load_bundle  # noqa: E402
 
 

@@ -22,7 +22,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from proxytta_edge.edge_runtime.bench import graph_feeds  # noqa: E402,F401 (ab_graphs imports it from here)
+from proxytta_edge.edge_runtime.bench import graph_feeds  # noqa: E402
 from proxytta_edge.edge_runtime.bundle import _OPT_LEVELS, load_bundle  # noqa: E402
 
 
