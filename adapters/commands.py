@@ -87,8 +87,16 @@ def _live_info(src, args: argparse.Namespace) -> int:
 
 
 def _info(args: argparse.Namespace) -> int:
-    from .source import open_source
+    import importlib
 
+    from .source import SCHEMES, SourceURI, open_source
+
+    parsed = SourceURI.parse(args.uri)
+    module = importlib.import_module(SCHEMES[parsed.scheme]) if parsed.scheme in SCHEMES else None
+    listing = module.describe(parsed) if hasattr(module, "describe") else None  # e.g. a bag's topics
+    if listing is not None:
+        print(listing)
+        return 0
     src = open_source(args.uri)
     if getattr(src, "live", False):
         return _live_info(src, args)

@@ -270,6 +270,7 @@ SCHEMES: dict[str, str] = {
     "void": "proxytta_edge.adapters.readers.void",
     "graspnet": "proxytta_edge.adapters.readers.graspnet",
     "folder": "proxytta_edge.adapters.recording",
+    "rosbag": "proxytta_edge.adapters.readers.rosbag",
     "synthetic": "proxytta_edge.adapters.synthetic",
     "cam": "proxytta_edge.adapters.camera",
     "oak": "proxytta_edge.adapters.oak",

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shlex
 import signal
 import sys
 from typing import Any
@@ -12,13 +13,15 @@ from typing import Any
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--source", required=True, help="source URI (oak://, cam:0, cam:0+serial:..., or any recorded URI)")
     p.add_argument("--out", required=True, help="recording folder to create (replay it with folder:OUT)")
+    p.add_argument("--format", choices=("folder", "rosbag"), default="folder",
+                   help="folder: the kit's own format (default); rosbag: a ROS 2 bag folder, MCAP storage "
+                        "(read back with rosbag:OUT?...)")
     p.add_argument("--frames", type=int, default=None, help="stop after N frames (default: until Ctrl-C / the end)")
 
 
 def run(args: argparse.Namespace) -> int:
     from proxytta_edge.adapters import open_source
     from proxytta_edge.adapters.errors import KitError
-    from proxytta_edge.adapters.recording import RecordingWriter
 
     if args.frames is not None and args.frames < 1:
         raise KitError(f"--frames must be ≥ 1, got {args.frames}")
@@ -39,8 +42,8 @@ def run(args: argparse.Namespace) -> int:
             old[s] = signal.signal(s, _stop)
         source = state["source"] = open_source(args.source)
         try:
-            # frames are encoded and written on the writer's thread; `block`: every frame is kept
-            with RecordingWriter(args.out, sensor_meta={"source": args.source}, background=True, block=True) as w:
+            # folder: frames are encoded and written on the writer's thread; `block`: every frame is kept
+            with _writer(args) as w:
                 for frame in source:
                     if state["stopped"]:
                         break
@@ -55,5 +58,16 @@ def run(args: argparse.Namespace) -> int:
     finally:
         for s, h in old.items():
             signal.signal(s, h)
-    print(f"recorded {n} frames to {args.out}; replay: proxytta replay --data folder:{args.out}")
+    uri = getattr(w, "uri", f"folder:{args.out}")
+    print(f"recorded {n} frames to {args.out}; replay: proxytta replay --data {shlex.quote(uri)}")
     return 0
+
+
+def _writer(args: argparse.Namespace) -> Any:
+    if args.format == "rosbag":
+        from proxytta_edge.adapters.rosbag_writer import RosbagWriter
+
+        return RosbagWriter(args.out, sensor_meta={"source": args.source})
+    from proxytta_edge.adapters.recording import RecordingWriter
+
+    return RecordingWriter(args.out, sensor_meta={"source": args.source}, background=True, block=True)

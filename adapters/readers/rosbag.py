@@ -1,0 +1,338 @@
+"""`rosbag:PATH?image=TOPIC&depth=TOPIC&info=TOPIC[&cloud=TOPIC|scan=TOPIC&extrinsics=FILE][&tolerance=S]`
+
+PATH: a ROS 1 `.bag`, a ROS 2 bag folder (metadata.yaml with sqlite3 or MCAP storage), a plain `.mcap` or `.db3`
+file, read with `rosbags` (pure Python, no ROS install). Without topic keys, `proxytta data info rosbag:PATH`
+lists the bag's usable topics and prints a URI to start from.
+
+Keys (besides frames, size, sparse, seed, trial and the corruptions every source takes):
+- `image` (required): the colour topic (Image or CompressedImage); its header stamps are the frames' times and
+  order (t = header stamp, s).
+- `depth`: a depth image registered to the colour image (same size, e.g. RealSense's aligned_depth_to_color):
+  the dense ground truth, and what `sparse=` samples from when there is no measured sparse input.
+- `info`: CameraInfo: K (distortion coefficients and model go to meta; the images are used as recorded, so
+  use rectified topics), checked against the image size; or give `fx, fy, cx, cy` instead.
+- `cloud` (PointCloud2) or `scan` (LaserScan), with `extrinsics=FILE` (the 4×4 T_cam_from_sensor of the paired
+  sources, adapters/projection.py; from the cloud's / scan's frame to the camera's optical frame): projected
+  into the camera with the frame's K as the sparse input (sparse=native, the default then).
+- `sparse_image`: a depth image topic that already is the sparse input (what `proxytta record --format rosbag`
+  writes), the default sparse input when given.
+- `tolerance` (s, default 0.02): the partners of a colour frame are the messages nearest in header stamp and
+  less than this apart (depth and sparse images one-to-one, like TUM's associate.py; clouds and scans may pair
+  with several frames; CameraInfo: the nearest, any distance). A colour frame without a partner on a topic it
+  needs is left out, counted per topic in `unmatched` (logged at open, and in `info()`).
+
+Opening reads the chosen topics once to index their stamps (no image is kept); frames are decoded when asked
+for, each with one seek into the bag. meta: image_stamp, depth_stamp / cloud_stamp / ... and their dt,
+distortion, distortion_model, frame_id.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+from contextlib import suppress
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .. import rosbag_msgs as rm
+from ..frame import Frame
+from ..projection import load_extrinsics, project_points, project_scan, transform_points
+from ..source import RecordedSource, SourceError, SourceURI
+from .common import K_QUERY_KEYS, K_from_query, check_K, check_query
+from .tum import associate
+
+log = logging.getLogger(__name__)
+
+TOPIC_KEYS = ("image", "depth", "info", "cloud", "scan", "sparse_image")
+DEFAULT_TOLERANCE = 0.02  # s
+NEEDS_EXTRINSICS = ("cloud", "scan")
+
+
+def _bag_path(uri: SourceURI) -> Path:
+    p = Path(uri.path).expanduser()
+    if not p.exists():
+        raise SourceError(f"{uri.raw}: '{p}' does not exist (expected a .bag file, a ROS 2 bag folder or a .mcap file)")
+    if p.is_dir() and not (p / "metadata.yaml").is_file():
+        mcaps = sorted(p.glob("*.mcap"))
+        if len(mcaps) == 1:  # a folder that lost its metadata.yaml: its one MCAP file is the bag
+            return mcaps[0]
+        raise SourceError(f"{uri.raw}: folder '{p}' has no metadata.yaml (not a ROS 2 bag folder)")
+    return p
+
+
+def open_bag(uri: SourceURI) -> Any:
+    """An open rosbags AnyReader for PATH; one-line SourceErrors for what it refuses."""
+    try:
+        from rosbags.highlevel import AnyReader, AnyReaderError
+        from rosbags.typesys import Stores, get_typestore
+    except ImportError:
+        raise SourceError(f"{uri.raw}: reading ROS bags needs the rosbags package "
+                          "(pip install 'proxytta-edge[ros]')") from None
+    path = _bag_path(uri)
+    try:
+        reader = AnyReader([path], default_typestore=get_typestore(Stores.LATEST))
+        reader.open()
+    except (AnyReaderError, OSError, ValueError, KeyError) as exc:
+        raise SourceError(f"{uri.raw}: cannot read '{path}' as a ROS bag: {' '.join(str(exc).split())}") from None
+    return reader
+
+
+def _first(reader: Any, conns: list) -> Any:
+    for conn, _, raw in reader.messages(connections=conns):
+        return reader.deserialize(raw, conn.msgtype)
+    return None
+
+
+def list_topics(reader: Any) -> list[dict[str, Any]]:
+    """The bag's image / depth / CameraInfo / cloud / scan topics: kind, type, encoding, count, rate."""
+    duration = max(reader.duration, 1) * 1e-9
+    out = []
+    for name, info in reader.topics.items():
+        mt, kind, encoding = info.msgtype, None, ""
+        if mt in (rm.IMAGE, rm.COMPRESSED) and info.msgcount:
+            msg = _first(reader, info.connections)
+            kind, encoding = rm.image_kind(mt, msg) or "image (unusable)", rm.encoding_of(mt, msg)
+        elif mt in (rm.CAMERA_INFO, rm.CLOUD, rm.SCAN):
+            kind = {rm.CAMERA_INFO: "info", rm.CLOUD: "cloud", rm.SCAN: "scan"}[mt]
+        if kind:
+            out.append({"topic": name, "kind": kind, "type": mt, "encoding": encoding, "count": info.msgcount,
+                        "rate_hz": (info.msgcount - 1) / duration if info.msgcount > 1 else 0.0})
+    return out
+
+
+def _pick(topics: list[dict[str, Any]], kind: str, prefer: tuple[str, ...]) -> str | None:
+    names = [t["topic"] for t in topics if t["kind"] == kind]
+    for word in prefer:
+        for n in names:
+            if word in n:
+                return n
+    return names[0] if names else None
+
+
+def suggest_uri(path: str, topics: list[dict[str, Any]]) -> str | None:
+    image = _pick(topics, "colour", ("color", "rgb", "image"))
+    if image is None:
+        return None
+    keys = {"image": image, "depth": _pick(topics, "depth", ("aligned", "depth")),
+            "info": _pick(topics, "info", (image.rsplit("/", 1)[0],))}
+    cloud = _pick(topics, "cloud", ()) or _pick(topics, "scan", ())
+    if cloud and not keys["depth"]:
+        keys["cloud" if any(t["topic"] == cloud and t["kind"] == "cloud" for t in topics) else "scan"] = cloud
+        keys["extrinsics"] = "T_cam_from_sensor.json"
+    from ..source import encode_query
+
+    return f"rosbag:{path}?" + encode_query({k: v for k, v in keys.items() if v})
+
+
+def describe(uri: SourceURI) -> str | None:
+    """`data info` without topic keys: the topic listing and a URI to use; None when topics are named."""
+    if any(k in uri.query for k in TOPIC_KEYS):
+        return None
+    reader = open_bag(uri)
+    try:
+        topics = list_topics(reader)
+        lines = [f"bag         {uri.path} ({len(reader.topics)} topics, {reader.message_count} messages, "
+                 f"{reader.duration * 1e-9:.1f} s)"]
+        lines += [f"  {t['kind']:<17} {t['topic']:<44} {t['count']:>6} msgs  ~{t['rate_hz']:6.1f} Hz  "
+                  f"{t['type'].rsplit('/', 1)[-1]} {t['encoding']}".rstrip() for t in topics]
+        if not topics:
+            lines.append("  (no Image, CompressedImage, CameraInfo, PointCloud2 or LaserScan topics)")
+        uri_hint = suggest_uri(uri.path, topics)
+        lines.append(f"use         {uri_hint}" if uri_hint else "use         (no colour image topic: nothing to read)")
+        return "\n".join(lines)
+    finally:
+        reader.close()
+
+
+class RosbagSource(RecordedSource):
+    default_sparse = "harris"
+
+    def __init__(self, uri: SourceURI):
+        check_query(uri, (*TOPIC_KEYS, "extrinsics", "tolerance", *K_QUERY_KEYS))
+        self.uri = uri
+        q = uri.query
+        if "image" not in q:
+            raise SourceError(f"{uri.raw}: name the colour topic with image=TOPIC (and depth=, info=, cloud=...); "
+                              f"`proxytta data info rosbag:{uri.path}` lists the bag's topics")
+        if not any(k in q for k in ("depth", "cloud", "scan", "sparse_image")):
+            raise SourceError(f"{uri.raw}: no depth: give depth=TOPIC, cloud=TOPIC or scan=TOPIC")
+        if "cloud" in q and "scan" in q:
+            raise SourceError(f"{uri.raw}: give cloud= or scan=, not both")
+        self.tolerance = uri.float("tolerance", DEFAULT_TOLERANCE)
+        if self.tolerance <= 0:
+            raise SourceError(f"{uri.raw}: tolerance must be > 0 s, got {self.tolerance:g}")
+        self.T = None
+        if "cloud" in q or "scan" in q:
+            if "extrinsics" not in q:
+                raise SourceError(f"{uri.raw}: {'cloud' if 'cloud' in q else 'scan'}= needs extrinsics=FILE, the "
+                                  "4×4 T_cam_from_sensor (JSON {\"T_cam_from_sensor\": [[...]]} or a text matrix)")
+            self.T = load_extrinsics(q["extrinsics"])
+        self.native_sparse = any(k in q for k in ("cloud", "scan", "sparse_image"))
+        self.K_query = K_from_query(uri)
+        if self.K_query is None and "info" not in q:
+            raise SourceError(f"{uri.raw}: no intrinsics: give info=CAMERA_INFO_TOPIC or fx, fy, cx, cy")
+        self._readers: dict[int, Any] = {}
+        self._lock = threading.Lock()
+        reader = self._reader()
+        self.topics = {k: q[k] for k in TOPIC_KEYS if k in q}
+        self._conns = self._connections(reader)
+        self._index(reader)
+        super().__init__(uri)
+
+    # -- opening ---------------------------------------------------------------------------------------------
+    def _reader(self) -> Any:
+        """This thread's reader: sqlite3 storage may only be used by the thread that opened it."""
+        tid = threading.get_ident()
+        with self._lock:
+            if tid not in self._readers:
+                self._readers[tid] = open_bag(self.uri)
+            return self._readers[tid]
+
+    def _connections(self, reader: Any) -> dict[str, list]:
+        expected = {"image": (rm.IMAGE, rm.COMPRESSED), "depth": (rm.IMAGE, rm.COMPRESSED),
+                    "sparse_image": (rm.IMAGE, rm.COMPRESSED), "info": (rm.CAMERA_INFO,), "cloud": (rm.CLOUD,),
+                    "scan": (rm.SCAN,)}
+        have = reader.topics
+        out = {}
+        for key, topic in self.topics.items():
+            if topic not in have:
+                usable = [t["topic"] for t in list_topics(reader)]
+                raise SourceError(f"{self.uri.raw}: {key}={topic}: no such topic in the bag (image, depth, info, "
+                                  f"cloud and scan topics there: {', '.join(usable) or 'none'})")
+            if have[topic].msgtype not in expected[key]:
+                raise SourceError(f"{self.uri.raw}: {key}={topic} is a {have[topic].msgtype}; expected "
+                                  f"{' or '.join(expected[key])}")
+            if not have[topic].msgcount:
+                raise SourceError(f"{self.uri.raw}: {key}={topic} has no messages")
+            out[key] = list(have[topic].connections)
+        return out
+
+    def _index(self, reader: Any) -> None:
+        """One pass over the chosen topics: per message its header stamp and where to find it again."""
+        where = {c.id: key for key, conns in self._conns.items() for c in conns}
+        entries: dict[str, list[tuple[float, int, int, int]]] = {k: [] for k in self.topics}
+        self._infos: list[tuple[float, dict[str, Any]]] = []
+        seen: dict[tuple[int, int], int] = {}
+        for conn, ts, raw in reader.messages(connections=[c for cs in self._conns.values() for c in cs]):
+            key = where[conn.id]
+            msg = reader.deserialize(raw, conn.msgtype)
+            nth = seen.get((conn.id, ts), 0)  # several messages of one connection at one bag time
+            seen[(conn.id, ts)] = nth + 1
+            stamp = rm.stamp_of(msg) or ts * 1e-9  # a driver that leaves the stamp 0: the bag's receive time
+            if key == "info":
+                self._infos.append((stamp, rm.camera_info(msg)))
+                continue
+            if key in ("image", "depth", "sparse_image"):
+                kind = rm.image_kind(conn.msgtype, msg)
+                want = "colour" if key == "image" else "depth"
+                if kind != want:
+                    accepted = rm.ACCEPTED_COLOUR if want == "colour" else rm.ACCEPTED_DEPTH
+                    raise SourceError(f"{self.uri.raw}: topic {self.topics[key]}: encoding "
+                                      f"'{rm.encoding_of(conn.msgtype, msg)}' cannot be read as {want} "
+                                      f"(accepted: {accepted})")
+            entries[key].append((stamp, conn.id, ts, nth))
+        for key in entries:
+            entries[key].sort()
+        self._entries = entries
+        img = np.array([e[0] for e in entries["image"]])
+        keep = np.ones(img.size, bool)
+        partner: dict[str, np.ndarray] = {}
+        self.unmatched: dict[str, int] = {}
+        for key in ("depth", "sparse_image", "cloud", "scan"):
+            if key not in entries:
+                continue
+            other = np.array([e[0] for e in entries[key]])
+            j = np.full(img.size, -1)
+            if key in ("depth", "sparse_image"):  # one-to-one, greedily by the smallest difference
+                for a, b in associate(img, other, self.tolerance):
+                    j[a] = b
+            elif other.size:
+                k = np.searchsorted(other, img)
+                lo, hi = np.clip(k - 1, 0, other.size - 1), np.clip(k, 0, other.size - 1)
+                near = np.where(np.abs(other[lo] - img) <= np.abs(other[hi] - img), lo, hi)
+                j = np.where(np.abs(other[near] - img) < self.tolerance, near, -1)
+            self.unmatched[self.topics[key]] = int(np.count_nonzero(j < 0))
+            keep &= j >= 0
+            partner[key] = j
+        self.frames_in_bag = int(img.size)
+        self.records = [{"image": i, **{k: int(p[i]) for k, p in partner.items()}} for i in np.flatnonzero(keep)]
+        lost = {t: n for t, n in self.unmatched.items() if n}
+        if lost:
+            log.warning("%s: %s of %d colour frames left out (no partner within %g s)", self.uri.raw,
+                        ", ".join(f"{n} without {t}" for t, n in lost.items()), img.size, self.tolerance)
+        if not self.records:
+            span = ", ".join(f"{self.topics[k]} {e[0][0]:.3f}–{e[-1][0]:.3f} s" for k, e in entries.items() if e)
+            raise SourceError(f"{self.uri.raw}: no colour frame has all its partners within {self.tolerance:g} s "
+                              f"(stamps: {span})")
+
+    # -- reading ---------------------------------------------------------------------------------------------
+    def _count(self) -> int:
+        return len(self.records)
+
+    def _message(self, key: str, j: int) -> tuple[str, Any, float]:
+        stamp, conn_id, ts, nth = self._entries[key][j]
+        reader = self._reader()
+        conn = next(c for c in reader.connections if c.id == conn_id)
+        for n, (c, _, raw) in enumerate(reader.messages(connections=[conn], start=ts, stop=ts + 1)):
+            if n == nth:
+                return c.msgtype, reader.deserialize(raw, c.msgtype), stamp
+        raise SourceError(f"{self.uri.raw}: topic {self.topics[key]}: the message at {ts} ns is gone")
+
+    def _intrinsics(self, t: float, h: int, w: int) -> tuple[np.ndarray, dict[str, Any]]:
+        if self.K_query is not None:
+            return self.K_query.copy(), {}
+        stamps = np.array([s for s, _ in self._infos])
+        info = self._infos[int(np.argmin(np.abs(stamps - t)))][1]
+        if (info["height"], info["width"]) != (h, w) and info["height"] and info["width"]:
+            raise SourceError(f"{self.uri.raw}: CameraInfo {self.topics['info']} is for {info['width']}×"
+                              f"{info['height']} images, {self.topics['image']} is {w}×{h}")
+        K = check_K(info["K"], f"{self.uri.raw}: CameraInfo {self.topics['info']} K")
+        return K, {"distortion": info["D"], "distortion_model": info["model"]}
+
+    def _read(self, i: int) -> Frame:
+        rec = self.records[i]
+        mt, msg, t = self._message("image", rec["image"])
+        rgb = rm.colour(mt, msg, self.topics["image"])
+        h, w = rgb.shape[:2]
+        K, meta = self._intrinsics(t, h, w)
+        meta.update(image_stamp=t, frame_id=msg.header.frame_id)
+        dense: dict[str, np.ndarray] = {}
+        for key in ("depth", "sparse_image"):
+            if key in rec:
+                dmt, dmsg, ds = self._message(key, rec[key])
+                dense[key] = rm.depth(dmt, dmsg, self.topics[key])
+                if dense[key].shape != (h, w):
+                    raise SourceError(f"{self.uri.raw}: {self.topics[key]} is {dense[key].shape[1]}×"
+                                      f"{dense[key].shape[0]} but {self.topics['image']} is {w}×{h}: the depth must "
+                                      "be registered to the colour image (e.g. aligned_depth_to_color)")
+                meta.update({f"{key}_stamp": ds, f"{key}_dt": ds - t})
+        sparse = dense.get("sparse_image")
+        for key in ("cloud", "scan"):
+            if key in rec:
+                cmt, cmsg, cs = self._message(key, rec[key])
+                if key == "cloud":
+                    sparse = project_points(transform_points(self.T, rm.cloud_points(cmsg, self.topics[key])),
+                                            K, h, w)
+                else:
+                    sparse = project_scan(*rm.scan_arrays(cmsg), self.T, K, h, w)
+                meta.update({f"{key}_stamp": cs, f"{key}_dt": cs - t})
+        if sparse is None:
+            sparse = np.zeros((h, w), np.float32)
+        return Frame(rgb, sparse, dense.get("depth"), K, t, self.uri.raw, i, meta)
+
+    def info(self) -> dict[str, Any]:
+        return {**super().info(), "frames_in_bag": self.frames_in_bag, "unmatched": dict(self.unmatched),
+                "tolerance_s": self.tolerance, "topics": dict(self.topics)}
+
+    def close(self) -> None:
+        super().close()
+        with self._lock:
+            readers, self._readers = list(self._readers.values()), {}
+        for r in readers:
+            with suppress(Exception):  # a reader of another thread's sqlite connection cannot close from here
+                r.close()
+
+
+def open_source(uri: SourceURI) -> RosbagSource:
+    return RosbagSource(uri)
