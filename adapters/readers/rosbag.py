@@ -210,28 +210,25 @@ class RosbagSource(RecordedSource):
 
     def _index(self, reader: Any) -> None:
         """One pass over the chosen topics: per message its header stamp and where to find it again."""
-        where = {c.id: key for key, conns in self._conns.items() for c in conns}
+        where: dict[int, list[str]] = {}
+        for key, conns in self._conns.items():
+            for c in conns:
+                where.setdefault(c.id, []).append(key)
         entries: dict[str, list[tuple[float, int, int, int]]] = {k: [] for k in self.topics}
         self._infos: list[tuple[float, dict[str, Any]]] = []
         seen: dict[tuple[int, int], int] = {}
         for conn, ts, raw in reader.messages(connections=[c for cs in self._conns.values() for c in cs]):
-            key = where[conn.id]
             msg = reader.deserialize(raw, conn.msgtype)
             nth = seen.get((conn.id, ts), 0)  # several messages of one connection at one bag time
             seen[(conn.id, ts)] = nth + 1
             stamp = rm.stamp_of(msg) or ts * 1e-9  # a driver that leaves the stamp 0: the bag's receive time
-            if key == "info":
-                self._infos.append((stamp, rm.camera_info(msg)))
-                continue
-            if key in ("image", "depth", "sparse_image"):
-                kind = rm.image_kind(conn.msgtype, msg)
-                want = "colour" if key == "image" else "depth"
-                if kind != want:
-                    accepted = rm.ACCEPTED_COLOUR if want == "colour" else rm.ACCEPTED_DEPTH
-                    raise SourceError(f"{self.uri.raw}: topic {self.topics[key]}: encoding "
-                                      f"'{rm.encoding_of(conn.msgtype, msg)}' cannot be read as {want} "
-                                      f"(accepted: {accepted})")
-            entries[key].append((stamp, conn.id, ts, nth))
+            for key in where[conn.id]:
+                if key == "info":
+                    self._infos.append((stamp, rm.camera_info(msg)))
+                    continue
+                if key in ("image", "depth", "sparse_image"):
+                    self._check_kind(key, conn.msgtype, msg)
+                entries[key].append((stamp, conn.id, ts, nth))
         for key in entries:
             entries[key].sort()
         self._entries = entries
@@ -259,12 +256,19 @@ class RosbagSource(RecordedSource):
         self.records = [{"image": i, **{k: int(p[i]) for k, p in partner.items()}} for i in np.flatnonzero(keep)]
         lost = {t: n for t, n in self.unmatched.items() if n}
         if lost:
-            log.warning("%s: %s of %d colour frames left out (no partner within %g s)", self.uri.raw,
-                        ", ".join(f"{n} without {t}" for t, n in lost.items()), img.size, self.tolerance)
+            log.warning("%s: colour frames left out for want of a partner within %g s: %s", self.uri.raw,
+                        self.tolerance, ", ".join(f"{n} of {img.size} on {t}" for t, n in lost.items()))
         if not self.records:
             span = ", ".join(f"{self.topics[k]} {e[0][0]:.3f}–{e[-1][0]:.3f} s" for k, e in entries.items() if e)
             raise SourceError(f"{self.uri.raw}: no colour frame has all its partners within {self.tolerance:g} s "
                               f"(stamps: {span})")
+
+    def _check_kind(self, key: str, msgtype: str, msg: Any) -> None:
+        want = "colour" if key == "image" else "depth"
+        if rm.image_kind(msgtype, msg) != want:
+            accepted = rm.ACCEPTED_COLOUR if want == "colour" else rm.ACCEPTED_DEPTH
+            raise SourceError(f"{self.uri.raw}: topic {self.topics[key]}: encoding '{rm.encoding_of(msgtype, msg)}' "
+                              f"cannot be read as {want} (accepted: {accepted})")
 
     # -- reading ---------------------------------------------------------------------------------------------
     def _count(self) -> int:
