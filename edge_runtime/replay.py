@@ -45,12 +45,13 @@ MONITOR_KEYS = ("heldout_err_adapted_mm", "heldout_err_source_mm", "heldout_poin
 def replay(uri: str, methods: list[MethodSpec], factory: BackendFactory, *, trials: int, height: int, width: int,
            profile: dict[str, Any], progress: bool = True, max_frames: int | None = None,
            trial_ids: list[int] | None = None, corruption: str | None = None,
-           corrupt_sparse: bool = False, open_stream: Callable[..., Any] | None = None) -> ReplayResult:
+           corrupt_sparse: bool = False, open_stream: Callable[..., Any] | None = None,
+           on_frame: Callable[[int, int, Any, dict[str, FrameResult]], None] | None = None) -> ReplayResult:
     """`trial_ids` runs only those trials of range(trials) (a sweep cell is one trial); None runs them all.
     `corruption` (`NAME:SEVERITY`, adapters/corruptions.py) shifts every frame's image; None: the clean stream.
     `corrupt_sparse` re-samples the sparse input on the corrupted image (else it stays the clean frame's).
     `open_stream(uri, **query)` replaces adapters.open_source (a sweep worker's frame cache); it must give the same
-    frames."""
+    frames. `on_frame(trial, k, frame, {method: FrameResult})` after each frame (a viewer), None: nothing."""
     from tqdm import tqdm
 
     from proxytta_edge.adapters import open_source
@@ -75,8 +76,9 @@ def replay(uri: str, methods: list[MethodSpec], factory: BackendFactory, *, tria
                 from proxytta_edge.adapters.errors import KitError
 
                 raise KitError(f"{uri} frame {frame.index}: no ground truth to evaluate against")
+            results = {}
             for name, backend in backends.items():
-                res = backend.process(frame.rgb, frame.sparse, k)
+                res = results[name] = backend.process(frame.rgb, frame.sparse, k)
                 m = depth_metrics(res.depth, frame.gt, profile["eval_min"], profile["eval_max"],
                                   profile.get("bottom_crop"))
                 monitor = getattr(res, "monitor", None) or {}  # probe frames of engines with a monitor only
@@ -88,6 +90,8 @@ def replay(uri: str, methods: list[MethodSpec], factory: BackendFactory, *, tria
                     panel.setdefault("depth", {})[name] = res.depth
                     if hasattr(backend, "weights_state"):  # the adapted weights, for the embedding figure
                         panel.setdefault("weights", {})[name] = backend.weights_state()
+            if on_frame is not None:
+                on_frame(trial, k, frame, results)
             if trial == 0 and k == panel_at:
                 panel.update(rgb=frame.rgb, sparse=frame.sparse, gt=frame.gt, frame=k)
         for name, backend in backends.items():

@@ -40,6 +40,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "settings replace the bundle's presets")
     p.add_argument("--no-monitor", action="store_true", help="switch the accuracy monitor off (no probe frames, no "
                    "monitor resets): what a method does without it, e.g. to measure what the monitor saves")
+    p.add_argument("--rerun", nargs="?", const="spawn", default=None, metavar="FILE.rrd|ADDRESS",
+                   help="log each frame of the first trial (images, sparse input, every method's prediction and error, "
+                        "losses, monitor decisions) to Rerun: bare flag spawns a viewer, FILE.rrd saves a recording, "
+                        "HOST:PORT streams to a running viewer (docs/ROS.md)")
     add_engine_arguments(p)
     add_method_arguments(p)
 
@@ -52,6 +56,7 @@ def run(args: argparse.Namespace) -> int:
     from proxytta_edge.edge_runtime.presets import load_presets
     from proxytta_edge.edge_runtime.replay import format_robustness, format_table, replay, robustness
     from proxytta_edge.edge_runtime.report import write_report
+    from proxytta_edge.edge_runtime.viewer import open_viewer
 
     from .defaults import engine_factory, resolve_methods, set_threads, torch_factory
 
@@ -86,12 +91,23 @@ def run(args: argparse.Namespace) -> int:
     def factory(method, trial: int):
         return BaselineBackend(method.name) if method.name in BASELINE_METHODS else network_factory(method, trial)
 
-    def run_one(corruption: str | None):
+    viewer = open_viewer(args.rerun, m["profile"])
+
+    def run_one(corruption: str | None, on_frame=None):
         return replay(args.data, methods, factory, trials=args.trials, height=m["input"]["height"],
                       width=m["input"]["width"], profile=m["profile"], progress=not args.quiet,
-                      max_frames=args.frames, corruption=corruption, corrupt_sparse=args.corrupt_sparse)
+                      max_frames=args.frames, corruption=corruption, corrupt_sparse=args.corrupt_sparse,
+                      on_frame=on_frame)
 
-    result = run_one(None)
+    def log_first_trial(trial: int, k: int, frame, results) -> None:  # the viewer sees the clean stream's first trial
+        if trial == 0:
+            viewer.log(k, frame, results)
+
+    try:
+        result = run_one(None, log_first_trial if viewer is not None else None)
+    finally:
+        if viewer is not None:
+            viewer.close()
     print(format_table(result))
     shifted = {}
     for c in corruptions:

@@ -1,0 +1,153 @@
+"""`--rerun [FILE.rrd | ADDRESS]`: log what the adaptation does, per frame, to a Rerun viewer or recording.
+
+Target: none given (bare `--rerun`) spawns a local viewer; `FILE.rrd` saves a recording to open later
+(`rerun FILE.rrd`; written under a temporary name and renamed on close); anything else is the address of a
+running viewer (`HOST:PORT`, or a full `rerun+http://HOST:PORT/proxy` URL), e.g. a laptop's viewer while the
+robot runs. Off by default: without the flag no viewer object exists and the loops only test for None.
+
+Entities (timelines: `frame`, the frame's position in the stream; `stamp`, the frame's own time):
+  world                               view coordinates RDF (x right, y down, z forward: the camera's optical frame)
+  world/camera                        Pinhole: K and resolution of the frames the network sees, so every depth
+                                      image below shows as a point cloud in the 3D view
+  world/camera/rgb                    Image: the colour image
+  world/camera/sparse                 DepthImage (m): the sparse input
+  world/camera/gt                     DepthImage (m): the dense ground truth, where the source has one
+  world/camera/prediction/METHOD      DepthImage (m): each method's prediction; `none` is the network before any
+                                      adaptation, an adapting method's is after its steps on the frame
+  error/METHOD                        DepthImage (m, turbo colour map): |prediction − gt| where gt > 0, else 0
+  metrics/METHOD/mae_mm, rmse_mm      Scalars: the frame's metrics as replay scores them (gt inside the
+                                      bundle's evaluation range)
+  losses/METHOD/TERM                  Scalars: the loss terms of the frame's last adaptation step (loss, loss_z,
+                                      loss_sm, loss_proxy), on frames that adapted
+  monitor/METHOD/heldout_err_adapted_mm, heldout_err_source_mm
+                                      Scalars: the accuracy monitor's held-out errors, on probe frames
+  monitor/METHOD/decision             Scalars: 1 on frames where the monitor or the guard acted (reset, pause,
+                                      rollback, undone frame, dropped step), 0 otherwise
+  events/METHOD                       TextLog: each such event, with its kind and detail
+  timing/METHOD/total_ms              Scalars: the frame's processing time
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from proxytta_edge.adapters.errors import KitError
+
+from .metrics import depth_metrics
+
+SPAWN = "spawn"  # the bare flag's value
+APP_ID = "proxytta"
+EPOCH_S = 1e8  # stamps above this are wall-clock times (a bag's), below it seconds since the stream began
+
+
+def _address(target: str) -> str:
+    if "://" in target:
+        return target
+    return f"rerun+http://{target}/proxy"
+
+
+class Viewer:
+    """One Rerun recording stream; `log(n, frame, results)` logs one frame's entities. Use `close()` at the end."""
+
+    def __init__(self, target: str = SPAWN, profile: Mapping[str, Any] | None = None,
+                 application_id: str = APP_ID):
+        try:
+            import rerun as rr
+        except ImportError:
+            raise KitError("--rerun needs the Rerun SDK (pip install 'proxytta-edge[viewer]')") from None
+        self.rr = rr
+        self.target = target
+        p = profile or {}
+        self._eval = (p.get("eval_min", 0.0), p.get("eval_max", np.inf), p.get("bottom_crop"))
+        self.rec = rr.RecordingStream(application_id)
+        self._file: Path | None = None
+        self._tmp: Path | None = None
+        if target == SPAWN:
+            self.rec.spawn()
+        elif target.lower().endswith(".rrd"):
+            self._file = Path(target).expanduser()
+            if not self._file.parent.is_dir():
+                raise KitError(f"--rerun {target}: folder '{self._file.parent}' does not exist")
+            self._tmp = self._file.with_name(f".{self._file.name}.partial-{os.getpid()}")
+            self.rec.save(self._tmp)
+        else:
+            self.rec.connect_grpc(_address(target))
+        self.rec.log("world", rr.ViewCoordinates.RDF, static=True)
+        self._K: tuple | None = None
+
+    def log(self, n: int, frame: Any, results: Mapping[str, Any]) -> None:
+        """Frame `n` (a Frame at the network's input size) and each method's FrameResult."""
+        rr, rec = self.rr, self.rec
+        rec.set_time("frame", sequence=n)
+        if frame.t > EPOCH_S:
+            rec.set_time("stamp", timestamp=frame.t)
+        else:
+            rec.set_time("stamp", duration=frame.t)
+        K = tuple(frame.K.reshape(-1)) + (frame.width, frame.height)
+        if K != self._K:  # the camera changes rarely: log it when it does
+            rec.log("world/camera", rr.Pinhole(image_from_camera=frame.K, resolution=[frame.width, frame.height],
+                                               camera_xyz=rr.ViewCoordinates.RDF))
+            self._K = K
+        rec.log("world/camera/rgb", rr.Image(frame.rgb))
+        rec.log("world/camera/sparse", rr.DepthImage(frame.sparse, meter=1.0))
+        gt = frame.gt
+        if gt is not None:
+            rec.log("world/camera/gt", rr.DepthImage(gt, meter=1.0))
+        for name, res in results.items():
+            depth = np.asarray(res.depth, np.float32)
+            rec.log(f"world/camera/prediction/{name}", rr.DepthImage(depth, meter=1.0))
+            if gt is not None and depth.shape == gt.shape:
+                err = np.where(gt > 0, np.abs(depth - gt), 0).astype(np.float32)
+                rec.log(f"error/{name}", rr.DepthImage(err, meter=1.0, colormap="turbo"))
+                m = depth_metrics(depth, gt, *self._eval)
+                for key in ("mae_mm", "rmse_mm") if m else ():
+                    rec.log(f"metrics/{name}/{key}", rr.Scalars(m[key]))
+            for term, value in (res.losses or {}).items():
+                rec.log(f"losses/{name}/{term}", rr.Scalars(float(value)))
+            for key, value in (getattr(res, "monitor", None) or {}).items():
+                if key.endswith("_mm"):
+                    rec.log(f"monitor/{name}/{key}", rr.Scalars(float(value)))
+            events = getattr(res, "events", None) or []
+            rec.log(f"monitor/{name}/decision", rr.Scalars(float(bool(events))))
+            for ev in events:
+                rec.log(f"events/{name}", rr.TextLog(f"{ev.kind}: {ev.detail}", level="WARN"))
+            rec.log(f"timing/{name}/total_ms", rr.Scalars(float(res.timings_ms.get("total", 0.0))))
+
+    def close(self) -> None:
+        """Send what is buffered; a file recording gets its final name."""
+        self.rec.flush()
+        self.rec.disconnect()
+        if self._tmp is not None and self._tmp.exists():
+            os.replace(self._tmp, self._file)
+            self._tmp = None
+
+
+def open_viewer(target: str | None, profile: Mapping[str, Any] | None = None) -> Viewer | None:
+    """The viewer for a `--rerun` value, or None when the flag was not given."""
+    return None if target is None else Viewer(target, profile)
+
+
+class LiveViewer:
+    """`proxytta run --rerun`: a live loop runs one method, so the un-adapted network's prediction (`none`) comes
+    from a second, non-adapting engine on the same bundle, built at the first frame. It costs one extra encode and
+    predict per frame, only while the viewer is on."""
+
+    def __init__(self, viewer: Viewer, service: Any):
+        self.viewer, self.service = viewer, service
+        self._none: Any = None
+
+    def __call__(self, n: int, frame: Any, result: Any) -> None:
+        engine = self.service.engine
+        results = {}
+        if engine.method.adapts:
+            if self._none is None:
+                from .engine import Engine
+                from .run_options import resolve_method
+
+                self._none = Engine(engine.bundle, resolve_method(engine.bundle, "none", {}))
+            results["none"] = self._none.process(frame.rgb, frame.sparse, n)
+        results[engine.method.name] = result
+        self.viewer.log(n, frame, results)
