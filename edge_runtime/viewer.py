@@ -10,13 +10,14 @@ Entities (timelines: `frame`, the frame's position in the stream; `stamp`, the f
   world/camera                        Pinhole: K and resolution of the frames the network sees, so every depth
                                       image below shows as a point cloud in the 3D view
   world/camera/rgb                    Image: the colour image
-  world/camera/sparse                 DepthImage (m): the sparse input
-  world/camera/gt                     DepthImage (m): the dense ground truth, where the source has one
-  world/camera/prediction/METHOD      DepthImage (m): each method's prediction; `none` is the network before any
+  world/camera/sparse                 DepthImage: the sparse input
+  world/camera/gt                     DepthImage: the dense ground truth, where the source has one
+  world/camera/prediction/METHOD      DepthImage: each method's prediction; `none` is the network before any
                                       adaptation, an adapting method's is after its steps on the frame
-  error/METHOD                        DepthImage (m, turbo colour map): |prediction − gt| where gt > 0, else 0
-  metrics/METHOD/mae_mm, rmse_mm      Scalars: the frame's metrics as replay scores them (gt inside the
-                                      bundle's evaluation range)
+  error/METHOD                        DepthImage (turbo colour map): |prediction − gt| where gt > 0, else 0
+Depth images are uint16 millimetres with meter=1000 (the viewer shows metres; depths beyond 65.5 m clip).
+  metrics/METHOD/mae_mm               Scalars: the frame's MAE as replay scores it (gt inside the bundle's
+                                      evaluation range)
   losses/METHOD/TERM                  Scalars: the loss terms of the frame's last adaptation step (loss, loss_z,
                                       loss_sm, loss_proxy), on frames that adapted
   monitor/METHOD/heldout_err_adapted_mm, heldout_err_source_mm
@@ -36,11 +37,16 @@ import numpy as np
 
 from proxytta_edge.adapters.errors import KitError
 
-from .metrics import depth_metrics
+from .metrics import evaluation_mask
 
 SPAWN = "spawn"  # the bare flag's value
 APP_ID = "proxytta"
 EPOCH_S = 1e8  # stamps above this are wall-clock times (a bag's), below it seconds since the stream began
+
+
+def _mm(depth: np.ndarray) -> np.ndarray:
+    """uint16 millimetres (meter=1000 tells Rerun): half the bytes of float32 metres, nothing the eye misses."""
+    return np.rint(np.clip(depth, 0, 65.535) * 1000.0).astype(np.uint16)
 
 
 def _address(target: str) -> str:
@@ -92,19 +98,20 @@ class Viewer:
                                                camera_xyz=rr.ViewCoordinates.RDF))
             self._K = K
         rec.log("world/camera/rgb", rr.Image(frame.rgb))
-        rec.log("world/camera/sparse", rr.DepthImage(frame.sparse, meter=1.0))
+        rec.log("world/camera/sparse", rr.DepthImage(_mm(frame.sparse), meter=1000.0))
         gt = frame.gt
         if gt is not None:
-            rec.log("world/camera/gt", rr.DepthImage(gt, meter=1.0))
+            rec.log("world/camera/gt", rr.DepthImage(_mm(gt), meter=1000.0))
         for name, res in results.items():
             depth = np.asarray(res.depth, np.float32)
-            rec.log(f"world/camera/prediction/{name}", rr.DepthImage(depth, meter=1.0))
+            rec.log(f"world/camera/prediction/{name}", rr.DepthImage(_mm(depth), meter=1000.0))
             if gt is not None and depth.shape == gt.shape:
-                err = np.where(gt > 0, np.abs(depth - gt), 0).astype(np.float32)
-                rec.log(f"error/{name}", rr.DepthImage(err, meter=1.0, colormap="turbo"))
-                m = depth_metrics(depth, gt, *self._eval)
-                for key in ("mae_mm", "rmse_mm") if m else ():
-                    rec.log(f"metrics/{name}/{key}", rr.Scalars(m[key]))
+                err = np.where(gt > 0, np.abs(depth - gt), 0)
+                rec.log(f"error/{name}", rr.DepthImage(_mm(err), meter=1000.0, colormap="turbo"))
+                mask = evaluation_mask(gt, *self._eval)
+                if mask.any():  # replay's MAE (metrics.depth_metrics), without the figures nobody plots here
+                    mae = np.abs(depth[mask].astype(np.float64) - gt[mask].astype(np.float64)).mean() * 1000.0
+                    rec.log(f"metrics/{name}/mae_mm", rr.Scalars(float(mae)))
             for term, value in (res.losses or {}).items():
                 rec.log(f"losses/{name}/{term}", rr.Scalars(float(value)))
             for key, value in (getattr(res, "monitor", None) or {}).items():
