@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from . import rosbag_msgs as rm
+from .atomic import fsync_dir
 from .frame import Frame
 from .source import SourceError, encode_query
 
@@ -88,7 +89,16 @@ class RosbagWriter:
             return
         self._closed = True
         self._writer.close()
-        os.replace(self._tmp_parent / self.path.name, self.path)
+        bag = self._tmp_parent / self.path.name
+        for f in bag.iterdir():  # durable before the rename makes them the recording
+            fd = os.open(f, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        fsync_dir(bag)
+        os.replace(bag, self.path)
+        fsync_dir(self.path.parent)
         shutil.rmtree(self._tmp_parent, ignore_errors=True)
 
     def __enter__(self) -> "RosbagWriter":

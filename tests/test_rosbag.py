@@ -263,3 +263,43 @@ def test_replay_of_a_bag_recorded_from_tum_gives_the_tum_mae(tmp_path, capsys):
     assert a.frames == b.frames == 4
     assert b.methods["nearest"]["mae_mm"]["mean"] == a.methods["nearest"]["mae_mm"]["mean"] > 0
     assert b.methods["nearest"]["mae_mm"]["std"] == a.methods["nearest"]["mae_mm"]["std"] > 0  # trials differ
+
+
+def test_laser_scan_projects_through_the_extrinsics(tmp_path, extrinsics):
+    """A planar scan (ROS: x forward, y left) 10 cm below the camera: the beams land on the row 0.1 m below the
+    optical axis at each range, at the column of their bearing."""
+    beams = [(0.0, 2.0), (0.2, 3.0), (-0.3, 1.5)]  # (angle rad, range m) that fall inside the image
+    angle_min, inc = -0.3, 0.1
+    angles = angle_min + inc * np.arange(8)
+    ranges = np.full(8, np.inf, np.float32)  # inf: no return
+    for a, r in beams:
+        ranges[int(round((a - angle_min) / inc))] = r
+    ranges[1] = 0.05  # below range_min: dropped
+
+    def messages(ts):
+        out = []
+        for i in range(2):
+            t = T0 + i * PERIOD
+            hdr = rm.header(ts, t, "camera_color_optical_frame")
+            out.append(("/cam/color/image_raw", rm.IMAGE, int(t * 1e9), rm.image_msg(ts, hdr, colour_at(i), "rgb8")))
+            out.append(("/cam/depth", rm.IMAGE, int(t * 1e9),
+                        rm.image_msg(ts, hdr, depth_mm_at(i).astype(np.float32) / 1000, "32FC1")))
+            scan = ts.types[rm.SCAN](header=rm.header(ts, t + 0.001, "laser"), angle_min=angle_min,
+                                     angle_max=angle_min + 7 * inc, angle_increment=inc, time_increment=0.0,
+                                     scan_time=0.1, range_min=0.1, range_max=12.0, ranges=ranges,
+                                     intensities=np.zeros(8, np.float32))
+            out.append(("/scan", rm.SCAN, int((t + 0.001) * 1e9), scan))
+        return out
+
+    bag = write_ros2(tmp_path / "scan", messages)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    with open_source(f"rosbag:{bag}?image=/cam/color/image_raw&depth=/cam/depth&scan=/scan&extrinsics={extrinsics}"
+                     f"&fx={fx}&fy={fy}&cx={cx}&cy={cy}") as src:
+        f = src[1]
+        assert f.meta["scan_dt"] == pytest.approx(0.001, abs=1e-6)
+        np.testing.assert_allclose(f.gt, depth_mm_at(1) / 1000.0, rtol=1e-6)
+        assert np.count_nonzero(f.sparse) == len(beams)
+        for a, r in beams:  # camera point (−r·sin a, 0.1, r·cos a)
+            z = r * np.cos(a)
+            col, row = int(round(fx * -r * np.sin(a) / z + cx)), int(round(fy * 0.1 / z + cy))
+            assert f.sparse[row, col] == pytest.approx(z, rel=1e-5)
