@@ -23,7 +23,7 @@ Depth images are uint16 millimetres with meter=1000 (the viewer shows metres; de
   monitor/METHOD/heldout_err_adapted_mm, heldout_err_source_mm
                                       Scalars: the accuracy monitor's held-out errors, on probe frames
   monitor/METHOD/decision             Scalars: 1 on frames where the monitor or the guard acted (reset, pause,
-                                      rollback, undone frame, dropped step), 0 otherwise
+                                      rollback, undone frame, dropped step, budget or sparse skip), 0 otherwise
   events/METHOD                       TextLog: each such event, with its kind and detail
   timing/METHOD/total_ms              Scalars: the frame's processing time
 """

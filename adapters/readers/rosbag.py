@@ -232,6 +232,7 @@ class RosbagSource(RecordedSource):
         for key in entries:
             entries[key].sort()
         self._entries = entries
+        self._info_stamps = np.array([s for s, _ in self._infos])
         img = np.array([e[0] for e in entries["image"]])
         keep = np.ones(img.size, bool)
         partner: dict[str, np.ndarray] = {}
@@ -286,8 +287,7 @@ class RosbagSource(RecordedSource):
     def _intrinsics(self, t: float, h: int, w: int) -> tuple[np.ndarray, dict[str, Any]]:
         if self.K_query is not None:
             return self.K_query.copy(), {}
-        stamps = np.array([s for s, _ in self._infos])
-        info = self._infos[int(np.argmin(np.abs(stamps - t)))][1]
+        info = self._infos[int(np.argmin(np.abs(self._info_stamps - t)))][1]
         if (info["height"], info["width"]) != (h, w) and info["height"] and info["width"]:
             raise SourceError(f"{self.uri.raw}: CameraInfo {self.topics['info']} is for {info['width']}×"
                               f"{info['height']} images, {self.topics['image']} is {w}×{h}")
