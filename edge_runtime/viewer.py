@@ -154,7 +154,9 @@ class LiveViewer:
                 from .engine import Engine
                 from .run_options import resolve_method
 
-                self._none = Engine(engine.bundle, resolve_method(engine.bundle, "none", {}))
+                o = self.service.opts  # the run's execution providers and threads, as the service's own engine
+                self._none = Engine(engine.bundle, resolve_method(engine.bundle, "none", {}), threads=o.threads,
+                                    providers=o.providers.split(",") if o.providers else None)
             results["none"] = self._none.process(frame.rgb, frame.sparse, n)
         results[engine.method.name] = result
         self.viewer.log(n, frame, results)

@@ -38,7 +38,7 @@ import numpy as np
 from .. import rosbag_msgs as rm
 from ..frame import Frame
 from ..projection import load_extrinsics, project_points, project_scan, transform_points
-from ..source import RecordedSource, SourceError, SourceURI
+from ..source import RecordedSource, SourceError, SourceURI, encode_query
 from .common import K_QUERY_KEYS, K_from_query, check_K, check_query
 from .tum import associate
 
@@ -120,8 +120,6 @@ def suggest_uri(path: str, topics: list[dict[str, Any]]) -> str | None:
     if cloud and not keys["depth"]:
         keys["cloud" if any(t["topic"] == cloud and t["kind"] == "cloud" for t in topics) else "scan"] = cloud
         keys["extrinsics"] = "T_cam_from_sensor.json"
-    from ..source import encode_query
-
     return f"rosbag:{path}?" + encode_query({k: v for k, v in keys.items() if v})
 
 
@@ -174,11 +172,15 @@ class RosbagSource(RecordedSource):
             raise SourceError(f"{uri.raw}: no intrinsics: give info=CAMERA_INFO_TOPIC or fx, fy, cx, cy")
         self._readers: dict[int, Any] = {}
         self._lock = threading.Lock()
-        reader = self._reader()
         self.topics = {k: q[k] for k in TOPIC_KEYS if k in q}
-        self._conns = self._connections(reader)
-        self._index(reader)
-        super().__init__(uri)
+        reader = self._reader()
+        try:
+            self._conns = self._connections(reader)
+            self._index(reader)
+            super().__init__(uri)
+        except BaseException:
+            self._close_readers()
+            raise
 
     # -- opening ---------------------------------------------------------------------------------------------
     def _reader(self) -> Any:
@@ -331,6 +333,9 @@ class RosbagSource(RecordedSource):
 
     def close(self) -> None:
         super().close()
+        self._close_readers()
+
+    def _close_readers(self) -> None:
         with self._lock:
             readers, self._readers = list(self._readers.values()), {}
         for r in readers:
