@@ -244,25 +244,25 @@ def test_record_rosbag_of_a_stream_reads_back_exactly(tmp_path, capsys):
             assert fb.t == pytest.approx(fa.t, abs=1e-6)
 
 
-def test_replay_of_a_bag_recorded_from_tum_gives_the_tum_mae(tmp_path, capsys):
+def test_replay_of_a_bag_recorded_from_tum_gives_the_tum_mae(tiny_bundle, tmp_path, capsys):
     if not REAL.is_dir():
         pytest.skip(f"real samples absent: {REAL}")
-    from proxytta_edge.edge_runtime.baselines import BASELINE_METHODS, BaselineBackend
-    from proxytta_edge.edge_runtime.replay import replay
-
-    tum = f"tum:{REAL / 'tum_fr1_rpy_late'}?frames=0:4"
+    tum = f"tum:{REAL / 'tum_fr1_rpy_late'}?frames=0:4&sparse=harris:40"
     out = tmp_path / "tum_bag"
     assert main(["record", "--source", f"{tum}&size=48x64", "--out", str(out), "--format", "rosbag"]) == 0
     bag = (f"rosbag:{out}?image=/camera/color/image_raw&depth=/camera/depth/image&info=/camera/color/camera_info"
-           "&sparse=harris:40")
-    methods = [BASELINE_METHODS["nearest"]]
-    profile = {"eval_min": 0.1, "eval_max": 10.0}
-    kw = dict(trials=2, height=48, width=64, profile=profile, progress=False)
-    a = replay(f"{tum}&sparse=harris:40", methods, lambda m, t: BaselineBackend(m.name), **kw)
-    b = replay(bag, methods, lambda m, t: BaselineBackend(m.name), **kw)
-    assert a.frames == b.frames == 4
-    assert b.methods["nearest"]["mae_mm"]["mean"] == a.methods["nearest"]["mae_mm"]["mean"] > 0
-    assert b.methods["nearest"]["mae_mm"]["std"] == a.methods["nearest"]["mae_mm"]["std"] > 0  # trials differ
+           "&sparse=harris:40")  # the sparse input re-sampled from the recorded depth, as the tum: source does
+    summaries = []
+    for data in (tum, bag):
+        capsys.readouterr()
+        assert main(["replay", "--bundle", str(tiny_bundle), "--data", data, "--methods", "none,nearest",
+                     "--trials", "2", "--quiet", "--json"]) == 0
+        summaries.append(json.loads(capsys.readouterr().out.strip().splitlines()[-1]))
+    a, b = summaries
+    assert a["frames"] == b["frames"] == 4
+    for name in ("none", "nearest"):  # the network and a fill of the sparse points: same frames, same samples
+        assert b["methods"][name]["mae_mm"] == a["methods"][name]["mae_mm"]
+        assert a["methods"][name]["mae_mm"]["mean"] > 0 and a["methods"][name]["mae_mm"]["std"] > 0
 
 
 def test_laser_scan_projects_through_the_extrinsics(tmp_path, extrinsics):
