@@ -66,8 +66,7 @@ class Viewer:
             raise KitError("--rerun needs the Rerun SDK (pip install 'proxytta-edge[viewer]')") from None
         self.rr = rr
         self.target = target
-        p = profile or {}
-        self._eval = (p.get("eval_min", 0.0), p.get("eval_max", np.inf), p.get("bottom_crop"))
+        self.set_profile(profile)
         self.rec = rr.RecordingStream(application_id)
         self._file: Path | None = None
         self._tmp: Path | None = None
@@ -83,6 +82,11 @@ class Viewer:
             self.rec.connect_grpc(_address(target))
         self.rec.log("world", rr.ViewCoordinates.RDF, static=True)
         self._K: tuple | None = None
+
+    def set_profile(self, profile: Mapping[str, Any] | None) -> None:
+        """The bundle's evaluation range (eval_min, eval_max, bottom_crop) for the logged MAE; None: all gt > 0."""
+        p = profile or {}
+        self._eval = (p.get("eval_min", 0.0), p.get("eval_max", np.inf), p.get("bottom_crop"))
 
     def log(self, n: int, frame: Any, results: Mapping[str, Any]) -> None:
         """Frame `n` (a Frame at the network's input size) and each method's FrameResult."""
@@ -145,18 +149,20 @@ class LiveViewer:
     def __init__(self, viewer: Viewer, service: Any):
         self.viewer, self.service = viewer, service
         self._none: Any = None
+        self._started = False
 
     def __call__(self, n: int, frame: Any, result: Any) -> None:
         engine = self.service.engine
-        results = {}
-        if engine.method.adapts:
-            if self._none is None:
+        if not self._started:  # the first frame: the service's engine exists now
+            self._started = True
+            self.viewer.set_profile(engine.profile)
+            if engine.method.adapts:
                 from .engine import Engine
                 from .run_options import resolve_method
 
                 o = self.service.opts  # the run's execution providers and threads, as the service's own engine
                 self._none = Engine(engine.bundle, resolve_method(engine.bundle, "none", {}), threads=o.threads,
                                     providers=o.providers.split(",") if o.providers else None)
-            results["none"] = self._none.process(frame.rgb, frame.sparse, n)
+        results = {} if self._none is None else {"none": self._none.process(frame.rgb, frame.sparse, n)}
         results[engine.method.name] = result
         self.viewer.log(n, frame, results)
