@@ -303,3 +303,19 @@ def test_laser_scan_projects_through_the_extrinsics(tmp_path, extrinsics):
             z = r * np.cos(a)
             col, row = int(round(fx * -r * np.sin(a) / z + cx)), int(round(fy * 0.1 / z + cy))
             assert f.sparse[row, col] == pytest.approx(z, rel=1e-5)
+
+
+def test_a_rewritten_bag_is_indexed_anew(tmp_path):
+    """replay opens the source once per trial: the stamps of an unchanged bag are kept, a changed bag is read again."""
+    from proxytta_edge.adapters.readers import rosbag
+
+    uri = (f"rosbag:{tmp_path / 'r.bag'}?image=/cam/color/image_raw&depth=/cam/aligned_depth_to_color/image_raw"
+           "&info=/cam/color/camera_info&sparse=uniform:0.1")
+    write_ros1(tmp_path / "r.bag", lambda ts: bag_messages(ts, n=5))
+    with open_source(uri) as a, open_source(uri) as b:
+        assert len(a) == len(b) == 4 and len(rosbag._SCANS) >= 1
+        assert a._entries is b._entries  # the second open reused the first one's pass
+    (tmp_path / "r.bag").unlink()
+    write_ros1(tmp_path / "r.bag", lambda ts: bag_messages(ts, n=8, late_depth=None))
+    with open_source(uri) as c:
+        assert len(c) == 8

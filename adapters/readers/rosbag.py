@@ -143,6 +143,18 @@ def describe(uri: SourceURI) -> str | None:
         reader.close()
 
 
+SCAN_CACHE = 4  # bags whose stamps this process keeps
+_SCANS: dict[tuple, tuple] = {}
+
+
+def _scan_key(uri: SourceURI, topics: dict[str, str]) -> tuple:
+    """The bag's files with their sizes and modification times, and the topics: a changed bag is scanned anew."""
+    path = _bag_path(uri).resolve()
+    files = sorted(path.iterdir()) if path.is_dir() else [path]
+    return (str(path), tuple((f.name, f.stat().st_size, f.stat().st_mtime_ns) for f in files if f.is_file()),
+            tuple(sorted(topics.items())))
+
+
 class RosbagSource(RecordedSource):
     default_sparse = "harris"
 
@@ -211,13 +223,26 @@ class RosbagSource(RecordedSource):
         return out
 
     def _index(self, reader: Any) -> None:
+        """The chosen topics' stamps (one pass over the bag, or this process's earlier pass over the same
+        unchanged bag: replay opens the source once per trial), then the colour frames' partners."""
+        key = _scan_key(self.uri, self.topics)
+        if key not in _SCANS:
+            _SCANS[key] = self._scan(reader)
+            while len(_SCANS) > SCAN_CACHE:
+                _SCANS.pop(next(iter(_SCANS)))
+        entries, self._infos = _SCANS[key]
+        self._entries = entries
+        self._info_stamps = np.array([s for s, _ in self._infos])
+        self._pair(entries)
+
+    def _scan(self, reader: Any) -> tuple[dict[str, list[tuple[float, int, int, int]]], list]:
         """One pass over the chosen topics: per message its header stamp and where to find it again."""
         where: dict[int, list[str]] = {}
         for key, conns in self._conns.items():
             for c in conns:
                 where.setdefault(c.id, []).append(key)
         entries: dict[str, list[tuple[float, int, int, int]]] = {k: [] for k in self.topics}
-        self._infos: list[tuple[float, dict[str, Any]]] = []
+        infos: list[tuple[float, dict[str, Any]]] = []
         seen: dict[tuple[int, int], int] = {}
         for conn, ts, raw in reader.messages(connections=[c for cs in self._conns.values() for c in cs]):
             msg = reader.deserialize(raw, conn.msgtype)
@@ -226,15 +251,16 @@ class RosbagSource(RecordedSource):
             stamp = rm.stamp_of(msg) or ts * 1e-9  # a driver that leaves the stamp 0: the bag's receive time
             for key in where[conn.id]:
                 if key == "info":
-                    self._infos.append((stamp, rm.camera_info(msg)))
+                    infos.append((stamp, rm.camera_info(msg)))
                     continue
                 if key in ("image", "depth", "sparse_image"):
                     self._check_kind(key, conn.msgtype, msg)
                 entries[key].append((stamp, conn.id, ts, nth))
         for key in entries:
             entries[key].sort()
-        self._entries = entries
-        self._info_stamps = np.array([s for s, _ in self._infos])
+        return entries, infos
+
+    def _pair(self, entries: dict[str, list[tuple[float, int, int, int]]]) -> None:
         img = np.array([e[0] for e in entries["image"]])
         keep = np.ones(img.size, bool)
         partner: dict[str, np.ndarray] = {}
