@@ -21,8 +21,9 @@ Keys (besides frames, size, sparse, seed, trial and the corruptions every source
   with several frames; CameraInfo: the nearest, any distance). A colour frame without a partner on a topic it
   needs is left out, counted per topic in `unmatched` (logged at open, and in `info()`).
 
-Opening reads the chosen topics once to index their stamps (no image is kept); frames are decoded when asked
-for, each with one seek into the bag. meta: image_stamp, depth_stamp / cloud_stamp / ... and their dt,
+Opening reads the chosen topics once to index their stamps (no image is kept; a process that opens the same
+unchanged bag again, as replay does per trial, reuses the index); frames are decoded when asked for, each with
+one seek into the bag. meta: image_stamp, depth_stamp / cloud_stamp / ... and their dt,
 distortion, distortion_model, frame_id.
 """
 from __future__ import annotations
