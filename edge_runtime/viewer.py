@@ -29,6 +29,7 @@ Depth images are uint16 millimetres with meter=1000 (the viewer shows metres; de
 """
 from __future__ import annotations
 
+import logging
 import os
 from pathlib import Path
 from typing import Any, Mapping
@@ -39,7 +40,10 @@ from proxytta_edge.adapters.errors import KitError
 
 from .metrics import evaluation_mask
 
+log = logging.getLogger(__name__)
+
 SPAWN = "spawn"  # the bare flag's value
+FLUSH_S = 10.0  # how long close() waits for buffered frames to reach a viewer
 APP_ID = "proxytta"
 EPOCH_S = 1e8  # stamps above this are wall-clock times (a bag's), below it seconds since the stream began
 
@@ -70,16 +74,21 @@ class Viewer:
         self.rec = rr.RecordingStream(application_id)
         self._file: Path | None = None
         self._tmp: Path | None = None
-        if target == SPAWN:
-            self.rec.spawn()
-        elif target.lower().endswith(".rrd"):
+        if target.lower().endswith(".rrd"):
             self._file = Path(target).expanduser()
             if not self._file.parent.is_dir():
                 raise KitError(f"--rerun {target}: folder '{self._file.parent}' does not exist")
             self._tmp = self._file.with_name(f".{self._file.name}.partial-{os.getpid()}")
-            self.rec.save(self._tmp)
-        else:
-            self.rec.connect_grpc(_address(target))
+        try:
+            if target == SPAWN:
+                self.rec.spawn()
+            elif self._tmp is not None:
+                self.rec.save(self._tmp)
+            else:
+                self.rec.connect_grpc(_address(target))
+        except Exception as exc:  # no viewer application, no display, a malformed address: the SDK's own reason
+            what = "spawn a viewer" if target == SPAWN else f"open {target}"
+            raise KitError(f"--rerun: cannot {what}: {' '.join(str(exc).split())}") from None
         self.rec.log("world", rr.ViewCoordinates.RDF, static=True)
         self._K: tuple | None = None
 
@@ -128,8 +137,12 @@ class Viewer:
             rec.log(f"timing/{name}/total_ms", rr.Scalars(float(res.timings_ms.get("total", 0.0))))
 
     def close(self) -> None:
-        """Send what is buffered; a file recording gets its final name."""
-        self.rec.flush()
+        """Send what is buffered (at most FLUSH_S to a viewer that is not there); a file recording gets its final
+        name. Never raises for the viewer: what the run did matters more than what could not be shown."""
+        try:
+            self.rec.flush(timeout_sec=FLUSH_S)
+        except RuntimeError as exc:  # the SDK's report of an unreachable viewer
+            log.warning("--rerun %s: %s", self.target, " ".join(str(exc).split()))
         self.rec.disconnect()
         if self._tmp is not None and self._tmp.exists():
             os.replace(self._tmp, self._file)
