@@ -69,11 +69,14 @@ def test_run_rerun_logs_before_and_after_adaptation(tiny_bundle, tmp_path, capsy
     assert scalars(rrd, "/metrics/none/mae_mm") != scalars(rrd, "/metrics/proxytta-fast/mae_mm")
 
 
-def test_rerun_into_a_missing_folder_is_one_line(tiny_bundle, tmp_path, capsys):
+@pytest.mark.parametrize("target, message", [("nope/x.rrd", "does not exist"),
+                                             ("bad host:::", "cannot open bad host:::")])
+def test_a_rerun_target_that_cannot_open_is_one_line(tiny_bundle, tmp_path, capsys, target, message):
+    target = str(tmp_path / target) if target.endswith(".rrd") else target
     assert main(["replay", "--bundle", str(tiny_bundle), "--data", TINY_STREAM, "--methods", "none", "--quiet",
-                 "--rerun", str(tmp_path / "nope" / "x.rrd")]) == 1
+                 "--rerun", target]) == 1
     err = capsys.readouterr().err.strip()
-    assert "\n" not in err and "does not exist" in err
+    assert "\n" not in err and message in err, err
 
 
 @pytest.mark.parametrize("argv", [["replay", "--rerun"], ["run", "--rerun", "x.rrd"]])
