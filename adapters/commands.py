@@ -91,8 +91,8 @@ def _info(args: argparse.Namespace) -> int:
 
     from .source import SCHEMES, SourceURI, open_source
 
-    parsed = SourceURI.parse(args.uri)
-    module = importlib.import_module(SCHEMES[parsed.scheme]) if parsed.scheme in SCHEMES else None
+    parsed = None if "+serial:" in args.uri else SourceURI.parse(args.uri)  # a paired URI is split by open_source
+    module = importlib.import_module(SCHEMES[parsed.scheme]) if parsed and parsed.scheme in SCHEMES else None
     listing = module.describe(parsed) if hasattr(module, "describe") else None  # e.g. a bag's topics
     if listing is not None:
         print(listing)
