@@ -6,8 +6,8 @@ kept non-decreasing):
   /camera/color/camera_info    CameraInfo: K of the frame, no distortion (the frames are what the kit uses)
   /camera/depth/image          Image 32FC1 metres, registered: the dense depth (frames that have one)
   /proxytta/sparse             Image 32FC1 metres, 0 = none: the sparse input as the source gave it
-The bag opens in the ROS tools (ros2 bag info, Foxglove, rviz via ros2 bag play) and comes back through
-`rosbag:OUT?` + TOPICS_QUERY. The bag is written into a hidden folder beside OUT and renamed to OUT on close,
+Bag format version 9 with the message definitions embedded (the layout ros2 bag and Foxglove read); it comes
+back through `RosbagWriter.uri`. The bag is written into a hidden folder beside OUT and renamed to OUT on close,
 so OUT is either a complete bag or absent.
 """
 from __future__ import annotations
