@@ -95,7 +95,9 @@ def _info(args: argparse.Namespace) -> int:
     module = importlib.import_module(SCHEMES[parsed.scheme]) if parsed and parsed.scheme in SCHEMES else None
     listing = module.describe(parsed) if hasattr(module, "describe") else None  # e.g. a bag's topics
     if listing is not None:
-        print(listing)
+        print(listing.pop("text"))
+        if args.json:
+            print(json.dumps(listing))
         return 0
     src = open_source(args.uri)
     if getattr(src, "live", False):

@@ -188,6 +188,12 @@ def test_data_info_lists_topics_and_the_uri_to_use(tmp_path, capsys):
         assert line in out
     assert "5 msgs" in out and "Hz" in out
     uri = out.split("use ")[1].strip()
+    assert main(["data", "info", f"rosbag:{bag}", "--json"]) == 0
+    listing = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert listing["uri"] == uri
+    assert {t["topic"]: (t["kind"], t["count"]) for t in listing["topics"]} == {
+        "/cam/color/image_raw": ("colour", 5), "/cam/aligned_depth_to_color/image_raw": ("depth", 5),
+        "/cam/color/camera_info": ("info", 5), "/lidar/points": ("cloud", 3)}
     assert uri == (f"rosbag:{bag}?image=/cam/color/image_raw&depth=/cam/aligned_depth_to_color/image_raw"
                    "&info=/cam/color/camera_info")
     with open_source(uri) as src:

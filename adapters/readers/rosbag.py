@@ -124,8 +124,9 @@ def suggest_uri(path: str, topics: list[dict[str, Any]]) -> str | None:
     return f"rosbag:{path}?" + encode_query({k: v for k, v in keys.items() if v})
 
 
-def describe(uri: SourceURI) -> str | None:
-    """`data info` without topic keys: the topic listing and a URI to use; None when topics are named."""
+def describe(uri: SourceURI) -> dict[str, Any] | None:
+    """`data info` without topic keys: {"text": the listing, "bag", "topics", "uri": a URI to use or None};
+    None when topics are named."""
     if any(k in uri.query for k in TOPIC_KEYS):
         return None
     reader = open_bag(uri)
@@ -139,7 +140,7 @@ def describe(uri: SourceURI) -> str | None:
             lines.append("  (no Image, CompressedImage, CameraInfo, PointCloud2 or LaserScan topics)")
         uri_hint = suggest_uri(uri.path, topics)
         lines.append(f"use         {uri_hint}" if uri_hint else "use         (no colour image topic: nothing to read)")
-        return "\n".join(lines)
+        return {"text": "\n".join(lines), "bag": uri.path, "topics": topics, "uri": uri_hint}
     finally:
         reader.close()
 
