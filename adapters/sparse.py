@@ -15,7 +15,7 @@ valid pixels (never interpolated); 0 means no measurement. Specs (`make_sampler`
   so the clusters still cover the image and the count stays close to N. Clustering uses `init="random"`,
   `n_init=1`, 3 epochs, one thread and a `random_state` drawn from the rng, so a given rng gives a given map.
   Ties in the response are broken in a random (rng) order, not by pixel position.
-  Measured with `OMP_NUM_THREADS=1 taskset -c 1 python -m proxytta_edge.adapters.sparse --bench` (480×640 synthetic frame,
+  Measured with `OMP_NUM_THREADS=1 taskset -c 1 python tools/source_speed.py --sampler harris` (480×640 synthetic frame,
   N=1536): ~90 ms on one core, ≥ 0.98·N points, mean nearest-neighbour spacing ~9 px (without the
   suppression: ~170 ms and ~3 px, i.e. clumps).
 - `uniform:FRACTION` — round(FRACTION·#valid) valid pixels drawn without replacement.
@@ -29,8 +29,6 @@ valid pixels (never interpolated); 0 means no measurement. Specs (`make_sampler`
 """
 from __future__ import annotations
 
-import sys
-import time
 from typing import Callable
 
 import numpy as np
@@ -178,27 +176,3 @@ def remove_outliers(sparse: np.ndarray, kernel: int = 7, threshold_m: float = 1.
 def density(sparse: np.ndarray) -> float:
     """Fraction of pixels that hold a measurement."""
     return float(np.count_nonzero(sparse)) / max(1, sparse.size)
-
-
-def _bench(spec: str = "harris", height: int = 480, width: int = 640, runs: int = 10) -> str:
-    from scipy.spatial import cKDTree
-
-    from .synthetic import render_frame
-
-    rgb, depth, _ = render_frame(0, 10, height, width)
-    sampler = make_sampler(spec)
-    sampler(depth, rgb, np.random.default_rng(0))  # warm-up: imports
-    times, out = [], depth
-    for i in range(runs):
-        t0 = time.perf_counter()
-        out = sampler(depth, rgb, np.random.default_rng(i))
-        times.append(time.perf_counter() - t0)
-    v, u = np.nonzero(out)
-    nn = cKDTree(np.c_[v, u]).query(np.c_[v, u], k=2)[0][:, 1].mean()
-    return (f"{spec} at {height}x{width}: median {np.median(times) * 1e3:.0f} ms over {runs} runs, "
-            f"{len(v)} points, mean nearest-neighbour spacing {nn:.1f} px")
-
-
-if __name__ == "__main__":
-    print(_bench(*(sys.argv[2:3] or ["harris"])) if sys.argv[1:2] == ["--bench"] else
-          "usage: python -m proxytta_edge.adapters.sparse --bench [SPEC]")
