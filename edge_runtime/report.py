@@ -1,6 +1,6 @@
 """The replay report folder: report.md, results.json, frames.csv, error_over_frames.png, panel.png; with
 `--corruptions` the robustness table (mCE, mRR); with an accuracy monitor monitor.png (held-out vs true error);
-with proxy embeddings (proxytta/embeddings.py) embeddings.png, their t-SNE (the paper's Supp. F)."""
+with proxy embeddings (export/embeddings.py) embeddings.png, their t-SNE (the paper's Supp. F)."""
 from __future__ import annotations
 
 import csv
@@ -20,7 +20,7 @@ def write_report(result: ReplayResult, out_dir: str | Path, context: dict[str, A
                  corrupted: dict[str, ReplayResult] | None = None, robustness: dict[str, Any] | None = None,
                  embeddings: dict[str, Any] | None = None) -> Path:
     """`result` is the clean run; `corrupted` the same methods per `NAME:SEVERITY`, `robustness` their mCE/mRR
-    (replay.robustness), `embeddings` the proxy vectors of the panel frame (proxytta/embeddings.py)."""
+    (replay.robustness), `embeddings` the proxy vectors of the panel frame (export/embeddings.py)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     corrupted = corrupted or {}

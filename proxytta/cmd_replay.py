@@ -119,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _embeddings(result, bundle, model_dir) -> dict | None:
-    """Proxy embeddings of the report's panel frame, or None (the torch model is needed; see proxytta/embeddings)."""
-    from .embeddings import panel_embeddings
+    """Proxy embeddings of the report's panel frame, or None (the torch model is needed; see export/embeddings)."""
+    from proxytta_edge.export.embeddings import panel_embeddings
 
     return panel_embeddings(result.panel, bundle, model_dir)

@@ -6,7 +6,7 @@ the stream with).
 - (I0, z): p = h(g(e(I0, z))), the null-image branch, the target it is pulled towards.
 
 They come from the torch model (the bundle's graphs expose p only, and the adapt step keeps q inside), so this
-lives on the command side, which may import `export`; edge_runtime only plots the arrays. The model folder must be
+lives beside the torch model in `export`; edge_runtime/report.py only plots the arrays. The model folder must be
 the bundle's source: its adaptation layer is compared with the bundle's before anything is drawn."""
 from __future__ import annotations
 
@@ -39,7 +39,7 @@ def panel_embeddings(panel: dict[str, Any], bundle: Any, model_dir: str | Path,
         return {"skipped": "no method changed the adaptation layer on this stream"}
     import torch
 
-    from proxytta_edge.export.model import load_model, to_tensors
+    from .model import load_model, to_tensors
 
     try:
         model, heads = load_model(model_dir)
