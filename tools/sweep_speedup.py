@@ -1,7 +1,7 @@
 """Measure a local sweep against sequential `proxytta replay` runs of the same cells, in one run, back to back
-(the README's figures):
+(the figures of docs/SWEEPS.md):
 
-    python -m proxytta_edge.sweeps.speedup --data URI --methods lz-lsm,proxytta-fast --lr 1e-4,2e-4 --trials 2 --frames 15
+    python tools/sweep_speedup.py --data URI --methods lz-lsm,proxytta-fast --lr 1e-4,2e-4 --trials 2 --frames 15
 
 Sequential: one `proxytta replay` process per (method, setting) covering every trial, on all cores (what a bash
 loop over settings does). Sweep: one `proxytta sweep` process into a fresh folder, a local Ray instance on
@@ -28,7 +28,7 @@ def _timed(cmd: list[str]) -> tuple[float, dict]:
 def ray_overhead(num_cpus: int, n: int = 100) -> dict[str, float]:
     import ray
 
-    from .runner import connect
+    from proxytta_edge.sweeps.runner import connect
 
     t0 = time.perf_counter()
     connect(None, num_cpus)
@@ -48,7 +48,7 @@ def ray_overhead(num_cpus: int, n: int = 100) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m proxytta_edge.sweeps.speedup", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python tools/sweep_speedup.py", description=__doc__.split("\n\n")[0])
     p.add_argument("--bundle", default=None)
     p.add_argument("--data", required=True)
     p.add_argument("--methods", default="lz-lsm,proxytta-fast")
