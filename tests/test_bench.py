@@ -89,16 +89,18 @@ def tiny_model_dir(tmp_path_factory):
 
 
 def test_bench_command_smoke(tiny_bundle, tiny_model_dir, capsys):
+    """10 frames (1 warm-up) so the monitored runtime meets its first probe frame (frame 9); no settle gap."""
     assert main(["bench", "--bundle", str(tiny_bundle), "--model", str(tiny_model_dir), "--data", TINY_STREAM,
-                 "--frames", "2", "--warmup", "1", "--threads", "1", "--worker-frames", "2", "--compile-backend",
-                 "eager", "--json"]) == 0
+                 "--frames", "9", "--warmup", "1", "--threads", "1", "--worker-frames", "2", "--compile-backend",
+                 "eager", "--settle-s", "0", "--json"]) == 0
     out = capsys.readouterr().out.strip().splitlines()
     result = json.loads(out[-1])
     text = "\n".join(out[:-1])
     assert "speed-up" in text and "peak RSS" in text and "% of peak" in text
     for key in ("reference_ms", "runtime_ms", "speedup", "peak_rss_mb", "startup_ms", "peak_gflops",
                 "adapt_step_share_of_peak", "mae_rel_diff", "methods", "runtime_only", "compiled_reference_ms",
-                "speedup_compiled", "frame_share_of_peak", "compile_s", "proxy_target_ms"):
+                "speedup_compiled", "frame_share_of_peak", "compile_s", "proxy_target_ms", "reference_ms_mean",
+                "runtime_ms_mean", "monitor", "parity"):
         assert key in result, key
     assert "compiled ms" in text and "compilation" in text and "proxy target" in text
     assert result["speedup_compiled"] == pytest.approx(result["compiled_reference_ms"] / result["runtime_ms"])
@@ -112,6 +114,26 @@ def test_bench_command_smoke(tiny_bundle, tiny_model_dir, capsys):
     # sampled before and after the timed rows, the best kept (one short sample can catch a slow moment)
     assert len(result["peak_gflops_samples"]) == 2 and result["peak_gflops"] == max(result["peak_gflops_samples"])
     fast = result["methods"]["proxytta-fast/adapt-then-predict"]
+    # mean beside median, over the same 9 timed frames
+    for side in ("reference", "compiled", "runtime"):
+        t = fast[side]["total_ms"]
+        assert t["mean"] > 0 and t["median"] > 0 and t["p95"] >= t["median"]
+    assert result["runtime_ms_mean"] == fast["runtime"]["total_ms"]["mean"] and "median / mean / p95" in text
+    # the like-for-like runtime runs with the monitor off: no monitor stage; the monitored runtime is timed beside it
+    # and met its probe frame, whose stage is reported apart
+    assert fast["runtime"]["stages_ms"]["monitor"] == 0.0
+    mon = result["monitor"]
+    assert mon is fast["monitor"] or mon == fast["monitor"]
+    assert mon["probes"] == 1 and mon["probe_stage_ms_mean"] > 0 and mon["frame_ms"]["mean"] > 0
+    assert mon["cost_ms_per_frame"] == pytest.approx(mon["frame_ms"]["mean"] - fast["runtime"]["total_ms"]["mean"])
+    assert "accuracy monitor" in text and "probe frame" in text
+    assert "monitor" not in result["methods"]["none/adapt-then-predict"]  # nothing to monitor without adaptation
+    # parity at a learning rate that moves the weights: the adapted tensors agree, not only the MAE
+    par = result["parity"]
+    assert par["method"] == "proxytta-fast" and par["lr"] == 1e-2 and par["frames"] == 3
+    assert par["tensors_moved"] >= 2 and par["max_move"] > 1e-4  # the layer's weight and bias moved visibly
+    assert par["max_diff_share_of_move"] < 0.05 and par["worst_tensor"].startswith("adapter.")
+    assert par["mae_rel_diff"] < 0.01 and "parity at lr 0.01" in text
     # and paired: the adapt step graph beside a peak sample, round by round (the headline row only)
     paired = result["adapt_step_paired"]
     assert paired["rounds"] == 15 and 0 < paired["share_min"] <= paired["share_max"] and paired["share"] > 0
