@@ -225,7 +225,8 @@ def load_frames(path: str | Path) -> list[tuple[np.ndarray, np.ndarray]]:
     return [(t[f"rgb.{i}"], t[f"sparse.{i}"]) for i in range(sum(k.startswith("rgb.") for k in t))]
 
 
-def _random_frame(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+def random_frame(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """A fixed random frame (seed 0): uint8 colour noise and 0.5 % sparse points at 0.5–4 m."""
     rng = np.random.default_rng(0)
     rgb = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
     sparse = np.where(rng.random((h, w)) < 0.005, rng.uniform(0.5, 4.0, (h, w)), 0).astype(np.float32)
@@ -258,7 +259,7 @@ def _worker(argv: list[str]) -> int:
     bundle = load_bundle(args.bundle)
     engine = Engine(bundle, get_method(args.method, table=methods_from_manifest(bundle.presets)), mode=args.mode,
                     threads=args.threads, predict_precision=args.precision)
-    frames = given or [_random_frame(bundle.height, bundle.width)]
+    frames = given or [random_frame(bundle.height, bundle.width)]
     engine.process(*frames[0])
     startup_ms = (time.perf_counter() - t1) * 1000
     totals = [engine.process(*frames[i % len(frames)]).timings_ms["total"] for i in range(1, max(1, args.frames))]

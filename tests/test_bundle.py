@@ -139,7 +139,7 @@ def test_info_prints_graphs_roles_presets_and_figures(bundle_dir: Path, capsys):
 _POOLED = """
 import json, sys
 import numpy as np
-from proxytta_edge.edge_runtime.bench import _random_frame
+from proxytta_edge.edge_runtime.bench import random_frame
 from proxytta_edge.edge_runtime.bundle import load_bundle, ort_session, shared_thread_pool, use_shared_thread_pool
 from proxytta_edge.edge_runtime.engine import Engine
 from proxytta_edge.edge_runtime.methods import get_method, methods_from_manifest
@@ -147,7 +147,7 @@ bundle_dir, out = sys.argv[1], sys.argv[2]
 on = use_shared_thread_pool(2)
 b = load_bundle(bundle_dir)
 engine = Engine(b, get_method("proxytta-fast", table=methods_from_manifest(b.presets)), threads=2)
-depths = [engine.process(*_random_frame(b.height, b.width)).depth for _ in range(2)]
+depths = [engine.process(*random_frame(b.height, b.width)).depth for _ in range(2)]
 np.save(out, np.stack(depths))
 import onnxruntime as ort
 try:
@@ -167,13 +167,13 @@ def test_the_shared_thread_pool_gives_the_same_adaptation_and_the_kit_sessions_j
     subprocess, because the pool is the process's for good. PROXYTTA_ORT_POOL=own keeps a pool per session."""
     import os
 
-    from proxytta_edge.edge_runtime.bench import _random_frame
+    from proxytta_edge.edge_runtime.bench import random_frame
     from proxytta_edge.edge_runtime.engine import Engine
     from proxytta_edge.edge_runtime.methods import get_method, methods_from_manifest
 
     b = load_bundle(bundle_dir)
     engine = Engine(b, get_method("proxytta-fast", table=methods_from_manifest(b.presets)), threads=2)
-    want = np.stack([engine.process(*_random_frame(H, W)).depth for _ in range(2)])
+    want = np.stack([engine.process(*random_frame(H, W)).depth for _ in range(2)])
     for pool, expect in (("shared", True), ("own", False)):
         out = tmp_path / f"{pool}.npy"
         res = subprocess.run([sys.executable, "-c", _POOLED, str(bundle_dir), str(out)], capture_output=True,

@@ -10,15 +10,13 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-from proxytta_edge.adapters.source import open_source  # noqa: E402
-from proxytta_edge.edge_runtime.bundle import load_bundle, use_shared_thread_pool  # noqa: E402
-from proxytta_edge.edge_runtime.engine import STAGES, Engine  # noqa: E402
-from proxytta_edge.edge_runtime.methods import get_method, methods_from_manifest  # noqa: E402
+from proxytta_edge.adapters.source import open_source
+from proxytta_edge.edge_runtime.bundle import load_bundle, use_shared_thread_pool
+from proxytta_edge.edge_runtime.engine import STAGES, Engine
+from proxytta_edge.edge_runtime.methods import get_method, methods_from_manifest
 
 DEFAULT_DATA = "tum:../shared/data/real/tum_fr1_rpy_late"
 WARMUP = 2

@@ -10,24 +10,21 @@ import argparse
 import statistics
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from profile_graph import _frame  # noqa: E402
+from common import OPT_LEVELS, frame_for
 
-from proxytta_edge.edge_runtime.bench import graph_feeds  # noqa: E402
-from proxytta_edge.edge_runtime.bundle import load_bundle  # noqa: E402
+from proxytta_edge.edge_runtime.bench import graph_feeds
+from proxytta_edge.edge_runtime.bundle import load_bundle
 
 
-def session(path: str, threads: int, opt_level: str = "ORT_ENABLE_ALL"):
+def session(path: str, threads: int, opt_level: str = "all"):
     import onnxruntime as ort
 
     opts = ort.SessionOptions()
-    opts.graph_optimization_level = getattr(ort.GraphOptimizationLevel, opt_level)
+    opts.graph_optimization_level = getattr(ort.GraphOptimizationLevel, OPT_LEVELS[opt_level])
     opts.intra_op_num_threads, opts.inter_op_num_threads = threads, 1
     opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
     opts.log_severity_level = 3
@@ -35,18 +32,20 @@ def session(path: str, threads: int, opt_level: str = "ORT_ENABLE_ALL"):
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python tools/ab_graphs.py")
+    p = argparse.ArgumentParser(prog="python tools/ab_graphs.py", description=__doc__.splitlines()[0])
     p.add_argument("files", nargs="+", help="ONNX files (the first is the baseline)")
     p.add_argument("--bundle", default="bundles/default")
     p.add_argument("--graph", default="adapt_step")
     p.add_argument("--variant", default="fast")
     p.add_argument("--runs", type=int, default=30)
     p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--opt-levels", default=None, help="comma list of ORT levels per file (default all)")
+    p.add_argument("--opt-levels", default=None, help=f"optimisation level per file, comma-separated ({', '.join(OPT_LEVELS)}; default all)")
     args = p.parse_args(argv)
     bundle = load_bundle(args.bundle)
-    feeds = graph_feeds(bundle, args.variant, args.graph, *_frame(None, bundle.height, bundle.width))
-    levels = args.opt_levels.split(",") if args.opt_levels else ["ORT_ENABLE_ALL"] * len(args.files)
+    feeds = graph_feeds(bundle, args.variant, args.graph, *frame_for(None, bundle.height, bundle.width))
+    levels = args.opt_levels.split(",") if args.opt_levels else ["all"] * len(args.files)
+    if any(lv not in OPT_LEVELS for lv in levels):
+        p.error(f"--opt-levels {args.opt_levels}: each must be one of {', '.join(OPT_LEVELS)}")
     sessions = [session(f, args.threads, lv) for f, lv in zip(args.files, levels)]
     outs = [s.run(None, feeds) for s in sessions]
     times: list[list[float]] = [[] for _ in sessions]

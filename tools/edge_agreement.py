@@ -8,24 +8,26 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from proxytta_edge.adapters import open_source  # noqa: E402
-from proxytta_edge.adapters.readers.sevenscenes import edge_agreement  # noqa: E402
+from proxytta_edge.adapters import open_source
+from proxytta_edge.adapters.readers.sevenscenes import edge_agreement
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python tools/edge_agreement.py", description=__doc__.splitlines()[0])
     p.add_argument("uris", nargs="+", help="frame source URIs with ground-truth depth")
-    args = p.parse_args()
+    args = p.parse_args(argv)
     for uri in args.uris:
-        scores = [edge_agreement(f.rgb, f.gt) for f in open_source(uri) if f.gt is not None]
+        with open_source(uri) as src:
+            scores = [edge_agreement(f.rgb, f.gt) for f in src if f.gt is not None]
+        if not scores:
+            p.error(f"{uri}: no frame with ground-truth depth")
         print(f"{np.mean(scores):.3f}  ({len(scores)} frames)  {uri}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

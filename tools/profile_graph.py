@@ -20,17 +20,18 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from proxytta_edge.edge_runtime.bench import graph_feeds  # noqa: E402
-from proxytta_edge.edge_runtime.bundle import _OPT_LEVELS, load_bundle  # noqa: E402
+from proxytta_edge.edge_runtime.bench import graph_feeds
+from proxytta_edge.edge_runtime.bundle import load_bundle
+
+from common import OPT_LEVELS, frame_for
 
 
 def profile(path: Path, feeds: dict[str, np.ndarray], runs: int, threads: int, opt_level: str) -> dict:
     import onnxruntime as ort
 
     opts = ort.SessionOptions()
-    opts.graph_optimization_level = getattr(ort.GraphOptimizationLevel, _OPT_LEVELS[opt_level])
+    opts.graph_optimization_level = getattr(ort.GraphOptimizationLevel, OPT_LEVELS[opt_level])
     opts.intra_op_num_threads, opts.inter_op_num_threads = threads, 1
     opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
     opts.log_severity_level = 3
@@ -73,12 +74,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--data", default=None, help="a frame source URI (default: the first frame of TUM fr1/desk if "
                                                 "present, else a random frame)")
-    p.add_argument("--opt-level", default="all", choices=tuple(_OPT_LEVELS))
+    p.add_argument("--opt-level", default="all", choices=tuple(OPT_LEVELS))
     p.add_argument("--top", type=int, default=15)
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     bundle = load_bundle(args.bundle)
-    rgb, sparse = _frame(args.data, bundle.height, bundle.width)
+    rgb, sparse = frame_for(args.data, bundle.height, bundle.width)
     feeds = graph_feeds(bundle, args.variant, args.graph, rgb, sparse)
     path = Path(args.file) if args.file else bundle.path / bundle.manifest["variants"][args.variant]["graphs"][args.graph]
     res = profile(path, feeds, args.runs, args.threads, args.opt_level)
@@ -94,21 +95,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps(res))
     return 0
-
-
-def _frame(uri: str | None, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
-    from proxytta_edge.adapters import open_source
-
-    if uri is None:
-        real = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "tum_fr1_desk"
-        if not real.is_dir():
-            from proxytta_edge.edge_runtime.bench import _random_frame
-
-            return _random_frame(h, w)
-        uri = f"tum:{real}"
-    with open_source(uri, size=f"{h}x{w}") as src:
-        f = src[0]
-    return f.rgb, f.sparse
 
 
 if __name__ == "__main__":

@@ -16,21 +16,24 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-from proxytta_edge.adapters.readers.tum import CAMERAS, _pose_matrix, _read_groundtruth, camera_of  # noqa: E402
-from proxytta_edge.adapters.source import SourceURI, open_source  # noqa: E402
+from scipy.spatial.transform import Rotation
+
+from proxytta_edge.adapters.readers.tum import CAMERAS, camera_of
+from proxytta_edge.adapters.source import SourceURI, open_source
 
 
 def rotation_at(gt: np.ndarray, stamp: float) -> np.ndarray:
     """The camera rotation of the mocap sample nearest `stamp` (mocap runs at 100 Hz)."""
-    return _pose_matrix(*gt[int(np.argmin(np.abs(gt[:, 0] - stamp))), 1:])[:3, :3]
+    row = gt[int(np.argmin(np.abs(gt[:, 0] - stamp)))]
+    return Rotation.from_quat(row[4:8]).as_matrix()  # TUM: stamp tx ty tz qx qy qz qw (scalar last)
 
 
 def offsets_px(folder: str, width: int) -> tuple[np.ndarray, np.ndarray]:
     """(per pair: |rgb stamp − depth stamp| in ms, image shift in pixels at `width`)."""
-    gt = _read_groundtruth(Path(folder) / "groundtruth.txt")
-    if gt is None:
+    path = Path(folder) / "groundtruth.txt"
+    if not path.is_file():
         raise SystemExit(f"{folder}: no groundtruth.txt (the mocap trajectory is needed)")
+    gt = np.loadtxt(path, comments="#", ndmin=2)
     src = open_source(f"tum:{folder}")
     fx = CAMERAS[camera_of(SourceURI.parse(f"tum:{folder}"), Path(folder))][0][0] * width / 640.0
     dts, shifts = [], []
