@@ -6,7 +6,7 @@ Everything else is derived from these fields, never from a method's name: the bu
 (`MethodSpec.variant`), whether it adapts, which reference class runs it (`algorithm`, looked up in
 export/reference.py's registry), and the BatchNorm statistics schedule (`bn_alpha`).
 
-Hyperparameters follow METHOD.md's MSG-CHN rows (our backbone is closest to MSG-CHN in size):
+Hyperparameters follow the MSG-CHN rows of docs/METHOD.md (our backbone is closest to MSG-CHN in size):
 indoor = NYUv2 (lr 2e-4, w_sm 0.8, w_z 1.0, w_proxy 0.4, 3 inner steps), outdoor = VKITTI
 (lr 2e-3, w_sm 1.0, w_z 1.0, w_proxy 0.2, 1 inner step). Override any field per run. One deliberate
 departure: the proxy-loss cutoff (see MethodSpec.proxy_cutoff).

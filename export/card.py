@@ -137,7 +137,7 @@ def write_card(out_dir: Path, command: str, summary: dict[str, Any], figures: di
             s = res["sensitivity"]
             lines.append(f"| {data} | {s['(I,z)']['mae_mm']:.1f} | {s['(I0,z)']['mae_mm']:.1f} | "
                          f"{s['(I,z0)']['mae_mm']:.1f} | {100 * _image_gap(res):+.1f} % |")
-    lines += ["", "## Targets (issue 14), measured", "", "| data | better than nearest fill | goal | "
+    lines += ["", "## Targets, measured", "", "| data | better than nearest fill | goal | "
               "null image worse by | goal |", "|---|---|---|---|---|"]
     for data, (gain_goal, gap_goal) in TARGET_GOALS.items():
         res = figures.get(data)

@@ -1,4 +1,4 @@
-"""ProxyTTA's losses as pure torch functions (METHOD.md), shared by training, the reference and the export.
+"""ProxyTTA's losses as pure torch functions (docs/METHOD.md), shared by training, the reference and the export.
 
 Image scale for the smoothness edge weight: RGB in [0, 1] (the official code feeds 0–255, where
 exp(−|∂I|) vanishes at almost every step and the term degenerates into plain total variation; on [0, 1]

@@ -1,4 +1,4 @@
-"""Indoor and outdoor profiles: the depth ranges a model is built for and evaluated on (METHOD.md protocol)."""
+"""Indoor and outdoor profiles: the depth ranges a model is built for and evaluated on (docs/METHOD.md, evaluation)."""
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass

@@ -1,4 +1,4 @@
-"""Proxy heads (METHOD.md stage b): projector g_ψ, predictor h_ω and the EMA target projector g_ψ'.
+"""Proxy heads (docs/METHOD.md, stage b): projector g_ψ, predictor h_ω and the EMA target projector g_ψ'.
 
 Each is Linear → BatchNorm1d → ReLU → Linear over per-pixel vectors of the proxy feature map (B·h·w × C,
 no pooling). At test time the heads are frozen and in eval mode (their BatchNorm1d uses running statistics),

@@ -1,4 +1,4 @@
-"""Source-domain stages (METHOD.md): stage 0 supervised pretraining of the backbone (m_φ bypassed),
+"""Source-domain stages (docs/METHOD.md): stage 0 supervised pretraining of the backbone (m_φ bypassed),
 stage a the adaptation layer alone, stage b the proxy heads (BYOL). Each stage is resumable from its
 checkpoint, validates after every epoch, and appends to a JSON-lines log."""
 from __future__ import annotations
