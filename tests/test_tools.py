@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ast
 import importlib
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -80,3 +81,27 @@ def test_rgb_depth_offset_on_tum_desk(tool, capsys):
     row = capsys.readouterr().out.splitlines()[-1].split()
     assert row[0] == "tum_fr1_desk" and row[1] == "9"
     assert 1.0 < float(row[3]) < 5.0  # mean shift px at 320 wide (2.4 when published)
+
+
+def _side(median: float) -> dict:
+    return {"total_ms": {"median": median, "mean": median * 1.05, "p95": median * 1.2},
+            "stages_ms": {"encode": median / 4, "predict": median / 4, "adapt_step": median / 2}, "mae_mm": 40.0}
+
+
+def test_bench_figure_draws_the_bench_json(tool, tmp_path, capsys):
+    """The picture of a `bench --json` line (the shape edge_runtime/benchmark.run_bench returns); a file that is not
+    one is refused with its name."""
+    row = {"reference": _side(300.0), "compiled": _side(200.0), "runtime": _side(100.0),
+           "monitor": {"frame_ms": {"median": 104.0, "mean": 106.0, "p95": 130.0}}}
+    result = {"methods": {"proxytta-fast/adapt-then-predict": row, "none/adapt-then-predict": {
+        k: v for k, v in row.items() if k != "monitor"}}, "speedup": 3.0, "headline": "proxytta-fast/adapt-then-predict",
+        "threads": 1}
+    src = tmp_path / "bench.json"
+    src.write_text("table lines first\n" + json.dumps(result) + "\n")
+    out = tmp_path / "bench.png"
+    assert tool("bench_figure").main([str(src), "--out", str(out)]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
+    src.write_text("not json\n")
+    with pytest.raises(SystemExit):
+        tool("bench_figure").main([str(src), "--out", str(out)])
+    assert "not the JSON line of `proxytta bench --json`" in capsys.readouterr().err
