@@ -72,33 +72,9 @@ def build_grid(args: argparse.Namespace):
     return grid
 
 
-def results_document(grid, out: Path, metric: str, outcome=None) -> tuple[dict, list, dict]:
-    """(the `sweep --json` object, the collected entries, the best settings) of a sweep folder."""
-    from proxytta_edge.sweeps.aggregate import best_settings, by_stream_and_setting, collect
-    from proxytta_edge.sweeps.store import Store
-
-    store = Store(out)
-    doc = store.read_grid()
-    entries = collect(store, doc)
-    keys = {k for e in doc["index"] for k in e["keys"]}
-    done = sum(store.has(k) for k in keys)
-    failed = [{"key": f["cell"]["key"], "data": f["cell"]["data"], "method": f["cell"]["method"]["name"],
-               "trial": f["cell"]["trial"], "error": f["error"], "attempts": f["attempts"]}
-              for f in store.failures(keys)]
-    best = best_settings(entries, metric)
-    cells = {"total": len(keys), "done": done, "failed": len(failed)}
-    if outcome is not None:
-        cells.update(computed=outcome.computed, cached=outcome.cached)
-    results = {"bundle": doc["bundle"], "bundle_hash": doc["bundle_hash"], "trials": grid.trials, "metric": metric,
-               "cells": cells, "results": by_stream_and_setting(entries, grid.trials),
-               "best": {m: {"setting": b["setting"], "value": b["value"], "latency_ms": b["latency_ms"]}
-                        for m, b in best.items()},
-               "failed": failed}
-    return results, entries, best
-
-
 def run(args: argparse.Namespace) -> int:
     from proxytta_edge.adapters.errors import KitError
+    from proxytta_edge.sweeps.aggregate import results_document, setting_label
     from proxytta_edge.sweeps.report import write_report
     from proxytta_edge.sweeps.runner import run_sweep
 
@@ -124,8 +100,6 @@ def run(args: argparse.Namespace) -> int:
     print(f"{results['cells']['done']}/{results['cells']['total']} cells done ({outcome.computed} computed now, "
           f"{outcome.cached} from the store), {len(results['failed'])} failed; {outcome.wall_s:.1f} s")
     for method, b in results["best"].items():
-        from proxytta_edge.sweeps.aggregate import setting_label
-
         print(f"best {method}: {setting_label(b['setting'])} → {args.metric} {b['value']:.2f}, "
               f"{b['latency_ms']:.1f} ms")
     print(f"report: {out / 'report.md'}")

@@ -3,6 +3,7 @@ edge_runtime.replay.summarise over the cells' rows, so the numbers are replay's)
 from __future__ import annotations
 
 import json
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -97,3 +98,27 @@ def best_settings(entries: list[dict[str, Any]], metric: str = "mae_mm",
         if ok:
             best[method] = min(ok, key=lambda r: r["value"])
     return best
+
+
+def results_document(grid: Any, out: str | Path, metric: str, outcome: Any = None
+                     ) -> tuple[dict[str, Any], list[dict[str, Any]], dict[str, Any]]:
+    """(the `sweep --json` object, the collected entries, the best settings) of a sweep folder: `grid` the
+    sweep's Grid (its trials), `outcome` what `run_sweep` returned (cells computed now and from the store)."""
+    store = Store(out)
+    doc = store.read_grid()
+    entries = collect(store, doc)
+    keys = {k for e in doc["index"] for k in e["keys"]}
+    done = sum(store.has(k) for k in keys)
+    failed = [{"key": f["cell"]["key"], "data": f["cell"]["data"], "method": f["cell"]["method"]["name"],
+               "trial": f["cell"]["trial"], "error": f["error"], "attempts": f["attempts"]}
+              for f in store.failures(keys)]
+    best = best_settings(entries, metric)
+    cells = {"total": len(keys), "done": done, "failed": len(failed)}
+    if outcome is not None:
+        cells.update(computed=outcome.computed, cached=outcome.cached)
+    results = {"bundle": doc["bundle"], "bundle_hash": doc["bundle_hash"], "trials": grid.trials, "metric": metric,
+               "cells": cells, "results": by_stream_and_setting(entries, grid.trials),
+               "best": {m: {"setting": b["setting"], "value": b["value"], "latency_ms": b["latency_ms"]}
+                        for m, b in best.items()},
+               "failed": failed}
+    return results, entries, best
