@@ -8,7 +8,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = [ROOT / "README.md", ROOT / "CHANGELOG.md", ROOT / "bundles" / "README.md", ROOT / "deploy" / "README.md",
-        ROOT / "tools" / "README.md", *sorted((ROOT / "docs").glob("*.md")), *sorted(ROOT.glob("models/*/MODEL_CARD.md"))]
+        ROOT / "tools" / "README.md", *sorted((ROOT / "docs").glob("*.md")),
+        *sorted(ROOT.glob("models/*/MODEL_CARD.md"))]
 HISTORY = re.compile(r"\b([Ss]ession [0-9]+|[Ii]ssue #?[0-9]+|[Rr]ound [0-9]+)\b")
 
 

@@ -93,9 +93,9 @@ def test_bench_figure_draws_the_bench_json(tool, tmp_path, capsys):
     one is refused with its name."""
     row = {"reference": _side(300.0), "compiled": _side(200.0), "runtime": _side(100.0),
            "monitor": {"frame_ms": {"median": 104.0, "mean": 106.0, "p95": 130.0}}}
-    result = {"methods": {"proxytta-fast/adapt-then-predict": row, "none/adapt-then-predict": {
-        k: v for k, v in row.items() if k != "monitor"}}, "speedup": 3.0, "headline": "proxytta-fast/adapt-then-predict",
-        "threads": 1}
+    plain = {k: v for k, v in row.items() if k != "monitor"}
+    result = {"methods": {"proxytta-fast/adapt-then-predict": row, "none/adapt-then-predict": plain},
+              "speedup": 3.0, "headline": "proxytta-fast/adapt-then-predict", "threads": 1}
     src = tmp_path / "bench.json"
     src.write_text("table lines first\n" + json.dumps(result) + "\n")
     out = tmp_path / "bench.png"

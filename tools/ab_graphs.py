@@ -39,7 +39,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--variant", default="fast")
     p.add_argument("--runs", type=int, default=30)
     p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--opt-levels", default=None, help=f"optimisation level per file, comma-separated ({', '.join(OPT_LEVELS)}; default all)")
+    p.add_argument("--opt-levels", default=None, help="optimisation level per file, comma-separated "
+                   f"({', '.join(OPT_LEVELS)}; default all)")
     args = p.parse_args(argv)
     bundle = load_bundle(args.bundle)
     feeds = graph_feeds(bundle, args.variant, args.graph, *frame_for(None, bundle.height, bundle.width))

@@ -38,7 +38,8 @@ def draw(result: dict, out: Path) -> None:
     handles, labels = ax.get_legend_handles_labels()
     uniq = dict(zip(labels, handles))
     ax.legend(uniq.values(), uniq.keys(), fontsize=8, frameon=False)
-    ax.set_title(f"speed-up {result['speedup']:.2f}× ({result['headline']}), {result['threads']} thread(s)", fontsize=9)
+    ax.set_title(f"speed-up {result['speedup']:.2f}× ({result['headline']}), {result['threads']} thread(s)",
+                 fontsize=9)
     stages = [s for s in next(iter(rows.values()))["runtime"]["stages_ms"]]
     left = [0.0] * len(rows)
     for s in stages:
