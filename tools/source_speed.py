@@ -4,7 +4,8 @@
     OMP_NUM_THREADS=1 taskset -c 1 python tools/source_speed.py --sampler harris --size 480x640 --runs 10
 
 Rendering: frames per second of `adapters.synthetic.bench` (cold start excluded, frames spread over two rooms).
-Sampler: the median time of `adapters.sparse.make_sampler(SPEC)` on one rendered frame, the points it kept and their mean nearest-neighbour spacing (harris without its non-maximum suppression clumps: ~3 px)."""
+Sampler: the median time of `adapters.sparse.make_sampler(SPEC)` on one rendered frame, the points it kept and
+their mean nearest-neighbour spacing (harris without its non-maximum suppression clumps: ~3 px)."""
 from __future__ import annotations
 
 import argparse
