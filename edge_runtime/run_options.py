@@ -19,6 +19,7 @@ from typing import Any, Iterable
 from proxytta_edge.adapters.errors import KitError
 
 from .guard import GuardConfig
+from .monitor import MonitorConfig
 
 MODES = ("adapt-then-predict", "low-latency")
 PRECISIONS = ("fp32", "fp16", "int8")
@@ -166,19 +167,10 @@ def _dataclass_options(cls: type, section: str, ranges: dict[str, dict[str, Any]
     return out
 
 
-def _monitor_config() -> type | None:
-    try:
-        from .monitor import MonitorConfig
-    except ImportError:
-        return None
-    return MonitorConfig
-
-
-_MONITOR = _monitor_config()
-SECTIONS = ("run", "method", "guard") + (("monitor",) if _MONITOR is not None else ())
+SECTIONS = ("run", "method", "guard", "monitor")
 OPTIONS: list[Option] = (_run_options() + _method_options()
                          + _dataclass_options(GuardConfig, "guard", _GUARD_RANGES, _GUARD_EXAMPLE)
-                         + (_dataclass_options(_MONITOR, "monitor", _MONITOR_RANGES) if _MONITOR else []))
+                         + _dataclass_options(MonitorConfig, "monitor", _MONITOR_RANGES))
 BY_SECTION: dict[str, dict[str, Option]] = {s: {o.name: o for o in OPTIONS if o.section == s} for s in SECTIONS}
 ENGINE_OPTIONS = ("mode", "threads", "providers", "budget_ms", "precision")  # shared with replay and bench
 
@@ -201,13 +193,13 @@ class RunOptions:
     def guard_config(self) -> GuardConfig:
         return GuardConfig(**self.guard)
 
-    def monitor_config(self) -> Any:
-        return _MONITOR(**self.monitor) if _MONITOR is not None else None
+    def monitor_config(self) -> MonitorConfig:
+        return MonitorConfig(**self.monitor)
 
     @classmethod
     def defaults(cls) -> "RunOptions":
         sec = {s: {o.name: o.default for o in BY_SECTION[s].values()} for s in SECTIONS}
-        return cls(sec["run"], {}, sec["guard"], sec.get("monitor", {}))
+        return cls(sec["run"], {}, sec["guard"], sec["monitor"])
 
 
 def check(section: str, name: str, value: Any, where: str) -> None:
@@ -298,24 +290,19 @@ def render_config_example() -> str:
     return "\n".join(lines)
 
 
-if __name__ == "__main__":
-    print(render_config_example(), end="")
 
-
-def method_table(bundle: Any, presets: Any = None) -> dict[str, Any]:
-    """The methods a run can choose: the bundle's presets, with those of a preset file (`--presets`: its path,
-    or the {name: MethodSpec} table edge_runtime.presets.load_presets read from it) on top."""
-    from .methods import method_table as builtin_table, methods_from_manifest
+def bundle_methods(bundle: Any, presets: Any = None) -> dict[str, Any]:
+    """The methods a run of `bundle` can choose: the bundle's presets (methods.method_table: the kit's built-in
+    presets of a profile, where the manifest has none), with those of a preset file (`--presets`: its path, or
+    the {name: MethodSpec} table edge_runtime.presets.load_presets read from it) on top."""
+    from .methods import method_table, methods_from_manifest
+    from .presets import load_presets
 
     m = bundle.manifest
-    table = methods_from_manifest(m["presets"]) if m.get("presets") else builtin_table(m["profile"]["name"])
+    table = methods_from_manifest(m["presets"]) if m.get("presets") else method_table(m["profile"]["name"])
     if isinstance(presets, dict):
         table = {**table, **presets}
     elif presets:
-        try:
-            from .presets import load_presets
-        except ImportError:
-            raise OptionError(f"--presets {presets}: this kit has no preset files (edge_runtime/presets.py)") from None
         table = {**table, **load_presets(presets)}
     return table
 
@@ -326,5 +313,9 @@ def resolve_method(bundle: Any, name: str, overrides: dict[str, Any], presets: A
 
     for key, value in overrides.items():
         check("method", key, value, f"[method] {key}")
-    spec = get_method(name.strip(), table=method_table(bundle, presets))
+    spec = get_method(name.strip(), table=bundle_methods(bundle, presets))
     return spec.with_overrides(**(overrides if spec.name != "none" else {}))
+
+
+if __name__ == "__main__":
+    print(render_config_example(), end="")

@@ -145,12 +145,9 @@ class Service:
             torch.set_num_threads(o.threads)
         bundle = load_bundle(o.bundle or self.default_bundle)
         method = resolve_method(bundle, o.method, o.overrides, o.presets)
-        kwargs: dict[str, Any] = dict(mode=o.mode, providers=o.providers.split(",") if o.providers else None,
-                                      threads=o.threads, budget_ms=o.budget_ms, guard=o.guard_config(),
-                                      predict_precision=o.precision)
-        if "monitor" in inspect.signature(Engine).parameters and o.monitor_config() is not None:
-            kwargs["monitor"] = o.monitor_config()
-        self.engine = Engine(bundle, method, **kwargs)
+        self.engine = Engine(bundle, method, mode=o.mode, providers=o.providers.split(",") if o.providers else None,
+                             threads=o.threads, budget_ms=o.budget_ms, guard=o.guard_config(),
+                             predict_precision=o.precision, monitor=o.monitor_config())
         if o.state:
             self._resume(o.state)
         return self.engine

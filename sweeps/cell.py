@@ -84,8 +84,7 @@ def run_cell(cell: dict[str, Any], bundle_src: dict[str, Any], threads: int) -> 
         _LOADED[bhash] = load_bundle(folder)
     bundle = _LOADED[bhash]
     set_threads(threads)
-    spec = MethodSpec.from_dict(cell["method"]) if hasattr(MethodSpec, "from_dict") else \
-        MethodSpec(**{k: v for k, v in cell["method"].items() if k != "variant"})
+    spec = MethodSpec.from_dict(cell["method"])
     ns = argparse.Namespace(mode=cell["mode"], providers=None, threads=threads, budget_ms=None, precision="fp32")
     result = replay(cell["data"], [spec], engine_factory(bundle, ns), trials=cell["trial"] + 1,
                     trial_ids=[cell["trial"]], height=bundle.height, width=bundle.width, profile=bundle.profile,
