@@ -6,11 +6,13 @@ roles) are the bundle contract; the exporter imports them from here so both side
 Imports onnxruntime, numpy and safetensors only (never torch.onnx, onnxscript or `export`)."""
 from __future__ import annotations
 
+import base64
+import functools
 import hashlib
 import json
 import os
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 
@@ -134,32 +136,86 @@ def _shared_cpu_arena(ort: Any) -> bool:
     return _ARENA["ok"]
 
 
-def use_shared_thread_pool(threads: int | None) -> bool:
+# y = x + x on float[2], opset 13 (written with onnx.helper; onnx is no device dependency, so its bytes live here):
+# the start-up self-tests of onnxruntime's private parts run it through the public API
+_PROBE_ONNX = base64.b64decode("CAgSCHByb3h5dHRhOjkKDgoBeAoBeBIBeSIDQWRkEgVwcm9iZVoPCgF4EgoKCAgBEgQKAggCYg8KAXkS"
+                               "CgoICAESBAoCCAJCBAoAEA0=")
+
+
+def _probe(session: Any) -> None:
+    x = np.array([1.5, -2.0], np.float32)
+    (y,) = session.run(["y"], {"x": x})
+    if not np.array_equal(y, x + x):
+        raise RuntimeError(f"the probe graph computed {y!r}, not {x + x!r}")
+
+
+def use_shared_thread_pool(threads: int | None, report: Callable[[str], None] | None = None) -> bool:
     """Run every onnxruntime session of this process on one thread pool of `threads` intra-op threads (None:
     onnxruntime's default, one per physical core) instead of a sleeping pool per session: a frame ~7 % faster
     (`proxytta bench`, 2 cores), because the engine runs four graphs in turn and each graph's work then lands on a
     worker that is still awake. Its workers spin for up to ~60 ms after a run before they sleep (onnxruntime's
-    default), which is why the device-side commands turn it on (`proxytta run / replay / bench / sweep`) and a
-    library caller decides for itself. Irreversible for the process: from then on every session must join the
-    pool (`ort_session` sees to it for the kit's own). False where the environment variable PROXYTTA_ORT_POOL is
-    "own" or this onnxruntime has no global pool."""
+    default), which is why the device-side commands turn it on (`proxytta run / replay / bench / sweep`, each once
+    all its options are known) and a library caller decides for itself. Irreversible for the process: from then
+    on every session must join the pool (`ort_session` sees to it for the kit's own).
+
+    The pool is set through onnxruntime's private `_pybind_state.set_global_thread_pool_sizes`; a probe session
+    on the pool checks that the call did what it is for. On any failure (the function gone, its signature
+    changed, a pool that does not take sessions) the process keeps a pool per session, the public default, and
+    `shared_pool_note()` (and `report`, once) says why. False then, or where PROXYTTA_ORT_POOL is "own"."""
     if "threads" in _POOL:  # already on: its size is the first caller's
         return True
-    if os.environ.get(POOL_ENV, "shared") == "own":
+    if os.environ.get(POOL_ENV, "shared") == "own" or "failed" in _POOL:
         return False
     try:
         from onnxruntime.capi import _pybind_state
 
         _pybind_state.set_global_thread_pool_sizes(int(threads or 0), 1)
-    except Exception:  # an onnxruntime build without global thread pools
+        _POOL["threads"] = threads
+        _probe(ort_session(_PROBE_ONNX))
+    except Exception as exc:  # any failure of a private API: the public per-session pools
+        _POOL.clear()
+        _POOL["failed"] = f"{type(exc).__name__}: {' '.join(str(exc).split())[:160]}"
+        if report is not None:
+            report(f"onnxruntime: no shared thread pool ({_POOL['failed']}); each session keeps its own")
         return False
-    _POOL["threads"] = threads
     return True
 
 
 def shared_thread_pool() -> bool:
     """Whether this process runs its onnxruntime sessions on the shared pool (`use_shared_thread_pool`)."""
     return "threads" in _POOL
+
+
+def shared_pool_threads() -> int | None:
+    """The intra-op size the shared pool was built with (None: onnxruntime's default, or no shared pool)."""
+    return _POOL.get("threads")
+
+
+def shared_pool_note() -> str | None:
+    """Why the shared pool could not be used (its private API failed its self-test), or None."""
+    return _POOL.get("failed")
+
+
+@functools.cache
+def ort_error_types() -> tuple[type[Exception], ...]:
+    """onnxruntime's own exception classes (Fail, InvalidArgument, RuntimeException, EPFail, ...: they derive from
+    Exception alone, so a frame loop must name them). Those its private pybind module lists, and whatever class a
+    deliberately wrong feed raises through the public API, so that a renamed or reshaped private module still
+    leaves the class a failing frame would raise. Computed once per process."""
+    import inspect
+
+    found: set[type[Exception]] = set()
+    try:
+        from onnxruntime.capi import onnxruntime_pybind11_state as ort_state
+
+        found |= {c for c in vars(ort_state).values() if inspect.isclass(c) and issubclass(c, Exception)}
+    except Exception:  # a private module: its absence must not cost the public probe below
+        pass
+    try:
+        ort_session(_PROBE_ONNX).run(["y"], {"x": np.zeros(3, np.float64)})  # wrong dtype and shape
+    except Exception as exc:
+        found.add(type(exc))
+    return tuple(sorted(found - {Exception}, key=lambda c: c.__name__))
 
 
 def ort_session(model: str | bytes, opts: Any = None, providers: Iterable[str] | None = None) -> Any:

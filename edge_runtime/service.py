@@ -18,7 +18,6 @@ counting, the stop and the outputs:
 from __future__ import annotations
 
 import contextlib
-import inspect
 import os
 import queue
 import signal
@@ -42,14 +41,13 @@ class ServiceError(KitError):
 
 
 def frame_errors() -> tuple[type[BaseException], ...]:
-    """The exceptions a frame may raise without ending the service: onnxruntime's (Fail, InvalidArgument,
-    RuntimeException, EPFail, ... all derive from Exception alone), OpenCV's, numeric and value errors, and
-    the kit's own (a malformed frame)."""
+    """The exceptions a frame may raise without ending the service: onnxruntime's (bundle.ort_error_types,
+    self-tested once per process), OpenCV's, numeric and value errors, and the kit's own (a malformed frame)."""
     import cv2
-    from onnxruntime.capi import onnxruntime_pybind11_state as ort_state
 
-    ort = [c for c in vars(ort_state).values() if inspect.isclass(c) and issubclass(c, Exception)]
-    return (ValueError, RuntimeError, ArithmeticError, KitError, cv2.error, *ort)
+    from .bundle import ort_error_types
+
+    return (ValueError, RuntimeError, ArithmeticError, KitError, cv2.error, *ort_error_types())
 
 
 class _End:

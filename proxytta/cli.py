@@ -36,7 +36,8 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-# commands that run the edge runtime's sessions: from the console they share one onnxruntime thread pool
+# commands that run the edge runtime's sessions: from the console they share one onnxruntime thread pool, sized
+# once all of a command's options are known (`run` merges its config file first, so it builds the pool itself)
 POOLED_COMMANDS = ("run", "replay", "bench", "sweep")
 
 
@@ -51,10 +52,11 @@ def main(argv: list[str] | None = None, shared_pool: bool = False) -> int:
     if not getattr(args, "_module", None):
         parser.print_help()
         return 2
-    if shared_pool and args.command in POOLED_COMMANDS:
+    args.shared_pool = shared_pool and args.command in POOLED_COMMANDS
+    if args.shared_pool and args.command != "run":  # their options are all on the command line
         from proxytta_edge.edge_runtime.bundle import use_shared_thread_pool
 
-        use_shared_thread_pool(getattr(args, "threads", None))
+        use_shared_thread_pool(getattr(args, "threads", None), report=lambda s: print(s, file=sys.stderr))
     try:
         return int(importlib.import_module(args._module).run(args) or 0)
     except KitError as exc:

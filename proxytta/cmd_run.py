@@ -24,6 +24,10 @@ def run(args: argparse.Namespace) -> int:
 
     # a bad config or option fails here, before any device is opened
     opts = merge(args, load_config(args.config) if args.config else None)
+    if getattr(args, "shared_pool", False):  # sized by the merged options: a config-only `threads` counts
+        from proxytta_edge.edge_runtime.bundle import use_shared_thread_pool
+
+        use_shared_thread_pool(opts.threads, report=lambda s: print(s, file=sys.stderr))
     service = Service(opts, default_bundle=DEFAULT_BUNDLE)
     with service.handle_signals():  # restored however run ends, a source that fails to open included
         code = service.run()

@@ -183,3 +183,65 @@ def test_the_shared_thread_pool_gives_the_same_adaptation_and_the_kit_sessions_j
         assert report["on"] is expect and report["shared"] is expect
         assert report["plain_session"] == ("refused" if expect else "accepted")
         np.testing.assert_allclose(np.load(out), want, rtol=1e-5, atol=1e-6)
+
+
+_BROKEN_POOL = """
+import json, sys
+from onnxruntime.capi import _pybind_state
+import numpy as np
+from proxytta_edge.edge_runtime.bundle import load_bundle, shared_pool_note, shared_thread_pool, use_shared_thread_pool
+if sys.argv[2] == "signature":  # a later onnxruntime that takes other arguments
+    _pybind_state.set_global_thread_pool_sizes = lambda intra: None
+elif sys.argv[2] == "no-op":  # one that accepts the call and builds no pool
+    _pybind_state.set_global_thread_pool_sizes = lambda *a: None
+else:  # one without it
+    del _pybind_state.set_global_thread_pool_sizes
+notes = []
+on = use_shared_thread_pool(1, report=notes.append)
+b = load_bundle(sys.argv[1])
+sess = b.session(b.graph("predict"))
+feeds = {i.name: np.zeros([d if isinstance(d, int) else 1 for d in i.shape], np.float32) for i in sess.get_inputs()}
+sess.run(None, feeds)
+print(json.dumps({"on": on, "shared": shared_thread_pool(), "note": shared_pool_note(), "reported": notes}))
+"""
+
+
+@pytest.mark.parametrize("change", ["signature", "no-op", "gone"])
+def test_a_changed_private_pool_api_falls_back_to_a_pool_per_session(bundle_dir, change):
+    """The process-wide pool rests on onnxruntime's private set_global_thread_pool_sizes: whatever becomes of it (a
+    changed signature, a call that builds nothing, no such function), the self-test at start-up turns the shared pool
+    off, says why once, and the bundle's sessions run on pools of their own."""
+    res = subprocess.run([sys.executable, "-c", _BROKEN_POOL, str(bundle_dir), change], capture_output=True,
+                         text=True, timeout=120)
+    assert res.returncode == 0, res.stderr[-2000:]
+    report = json.loads(res.stdout.strip().splitlines()[-1])
+    assert report["on"] is False and report["shared"] is False
+    assert report["note"] and report["reported"] == [f"onnxruntime: no shared thread pool ({report['note']}); "
+                                                     "each session keeps its own"]
+    assert {"signature": "TypeError", "no-op": "Error", "gone": "AttributeError"}[change] in report["note"]
+
+
+def test_onnxruntime_error_types_survive_a_changed_private_module(monkeypatch, bundle_dir):
+    """The frame loop catches onnxruntime's own exception classes (they derive from Exception alone). They come from
+    a private module; with that module emptied, the class a real failing run raises is still among them, found by
+    the public self-test."""
+    import types
+
+    import onnxruntime.capi
+
+    from proxytta_edge.edge_runtime import bundle as bundle_mod
+    from proxytta_edge.edge_runtime.service import frame_errors
+
+    b = load_bundle(bundle_dir)
+    sess = b.session(b.graph("predict"))
+    with pytest.raises(Exception) as real:
+        sess.run(None, {i.name: np.zeros(3, np.float64) for i in sess.get_inputs()})
+    assert type(real.value) in frame_errors()
+    monkeypatch.setattr(onnxruntime.capi, "onnxruntime_pybind11_state", types.ModuleType("reshaped"))
+    bundle_mod.ort_error_types.cache_clear()
+    try:
+        assert type(real.value) in bundle_mod.ort_error_types()
+        assert Exception not in frame_errors()
+    finally:
+        monkeypatch.undo()
+        bundle_mod.ort_error_types.cache_clear()

@@ -187,3 +187,28 @@ def test_bench_worker_unknown_method_is_one_line(tiny_bundle):
                                         "--method", "nope"], capture_output=True, text=True)
     err = out.stderr.strip().splitlines()
     assert out.returncode == 1 and len(err) == 1 and "unknown method 'nope'" in err[0]
+
+
+_POOL_OF_RUN = """
+import json, sys
+from proxytta_edge.cli import main
+from proxytta_edge.edge_runtime.bundle import shared_pool_threads, shared_thread_pool
+code = main(sys.argv[1:], shared_pool=True)
+print(json.dumps({"code": code, "shared": shared_thread_pool(), "threads": shared_pool_threads()}))
+"""
+
+
+def test_a_config_only_threads_reaches_the_onnxruntime_pool(tiny_bundle, tmp_path):
+    """The systemd path gives `threads` in the config file alone: the process-wide onnxruntime pool is sized from
+    the merged options, not from the command line before the config is read. In a subprocess: the pool is the
+    process's for good."""
+    from tests.conftest import TINY_STREAM
+
+    cfg = tmp_path / "config.toml"
+    cfg.write_text(f'[run]\nthreads = 1\nbundle = "{tiny_bundle}"\nsource = "{TINY_STREAM}"\nframes = 1\n'
+                   'method = "lz"\n')
+    res = subprocess.run([sys.executable, "-c", _POOL_OF_RUN, "run", "--config", str(cfg)], capture_output=True,
+                         text=True, timeout=120)
+    assert res.returncode == 0, res.stderr[-2000:]
+    report = json.loads(res.stdout.strip().splitlines()[-1])
+    assert report == {"code": 0, "shared": True, "threads": 1}
