@@ -28,6 +28,12 @@ behind, frames are dropped and counted (`dropped`) instead of blocking the calle
 `block=True` waits instead (for `proxytta record`, where every frame counts).
 The frames come back with source = this folder's URI (the recorded source is meta["recorded_source"]) and
 their original index, t and K; native_sparse = True.
+
+Runs: a device service writes each start's frames into a run folder of its own inside the configured one,
+PATH/run-YYYYMMDDTHHMMSSZ (`new_run_id`), so a restart never meets a finished recording. `folder:PATH` reads a
+recording, or a folder of runs: every run in name (= start) order, one stream. `RecordingWriter(...,
+append=True)` instead continues a recording in place: the index's partial tail line (a writer killed mid-append)
+is cut off and numbering resumes after the last committed frame.
 """
 from __future__ import annotations
 
@@ -139,23 +145,27 @@ class RecordingWriter:
 
     def __init__(self, path: str | Path, *, sensor_meta: dict[str, Any], background: bool = False,
                  block: bool = True, queue_frames: int = QUEUE_FRAMES, commit_every: int = COMMIT_EVERY,
-                 commit_every_s: float = COMMIT_EVERY_S):
+                 commit_every_s: float = COMMIT_EVERY_S, append: bool = False):
         self.path = Path(path).expanduser()
         index = self.path / "index.jsonl"
+        resumed = 0
+        self._created = time.strftime("%Y-%m-%dT%H:%M:%S%z")
         if index.is_file() and index.stat().st_size > 0:
-            raise SourceError(f"'{self.path}' already holds a recording (index.jsonl is not empty); "
-                              "choose a new folder")
+            if not append:
+                raise SourceError(f"'{self.path}' already holds a recording (index.jsonl is not empty); "
+                                  "choose a new folder, or append to it")
+            resumed, self._created = _resume_index(self.path)
         try:
             self.sensor_meta = _to_json(dict(sensor_meta))
         except _NotJSON:
             raise SourceError("sensor_meta must be JSON-serialisable (numbers, strings, lists, dicts)") from None
         for sub in ("rgb", "sparse", "gt"):
             (self.path / sub).mkdir(parents=True, exist_ok=True)
-        self.count = self.committed = self.dropped = self.syncs = 0
+        self.count = self.committed = resumed  # appending: numbering goes on after the last committed frame
+        self.dropped = self.syncs = 0
         self.clipped = 0
         self.error: str | None = None  # the background writer's failure, raised by the next write()
         self._warned = False
-        self._created = time.strftime("%Y-%m-%dT%H:%M:%S%z")
         self._commit_every, self._commit_every_s = max(1, commit_every), commit_every_s
         self._pending: list[tuple[str, list[Path]]] = []  # (index line, files) stored but not yet committed
         self._last_commit = time.monotonic()
@@ -350,6 +360,51 @@ class RecordingWriter:
 _CLOSE = object()  # the background writer's end-of-queue marker
 
 
+def _resume_index(folder: Path) -> tuple[int, str]:
+    """Prepare a recording for appending: cut the index's partial tail line off (a writer killed mid-append);
+    (the number after the last committed frame, the recording's `created`)."""
+    head = folder / "recording.json"
+    try:
+        header = json.loads(head.read_text())
+        if header["format"] != FORMAT or float(header["depth_units_per_m"]) != DEPTH_UNITS_PER_M:
+            raise ValueError
+    except (OSError, ValueError, KeyError, TypeError):
+        raise SourceError(f"'{head}': not a {FORMAT} header this kit can append to") from None
+    index = folder / "index.jsonl"
+    data = index.read_bytes()
+    complete = data[:data.rfind(b"\n") + 1]
+    if len(complete) < len(data):
+        with open(index, "r+b") as fh:
+            fh.truncate(len(complete))
+            os.fsync(fh.fileno())
+    last = -1
+    for num, raw in enumerate(complete.split(b"\n")[:-1], 1):
+        try:
+            last = max(last, int(json.loads(raw)["n"]) if raw.strip() else -1)
+        except (ValueError, KeyError, TypeError):
+            raise SourceError(f"'{index}' line {num}: not a frame record; cannot append") from None
+    return last + 1, str(header.get("created", time.strftime("%Y-%m-%dT%H:%M:%S%z")))
+
+
+RUN_PREFIX = "run-"
+
+
+def new_run_id(*parents: str | Path | None) -> str:
+    """A run id (run-YYYYMMDDTHHMMSSZ, UTC start time; -2, -3, ... within one second) free in every parent."""
+    base = RUN_PREFIX + time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    folders = [Path(p).expanduser() for p in parents if p]
+    run, k = base, 1
+    while any((f / run).exists() for f in folders):
+        k += 1
+        run = f"{base}-{k}"
+    return run
+
+
+def run_folders(path: Path) -> list[Path]:
+    """The runs of a folder of runs (sub-folders holding a recording), in name (= start) order."""
+    return sorted(p for p in path.iterdir() if p.is_dir() and (p / "recording.json").is_file())
+
+
 def read_index(path: Path, uri: SourceURI) -> tuple[list[dict], int, bool]:
     """(complete records whose files exist, how many lines were skipped for missing files, partial tail?)"""
     try:
@@ -381,28 +436,48 @@ class FolderSource(RecordedSource):
     def __init__(self, uri: SourceURI):
         check_query(uri)
         self.folder = require_dir(uri.path, uri, "recording folder")
-        head_path = self.folder / "recording.json"
-        if not head_path.is_file():
-            raise SourceError(f"{uri.raw}: '{self.folder}' is not a recording (missing recording.json)")
+        if (self.folder / "recording.json").is_file():
+            self.runs = [self.folder]
+        else:
+            self.runs = run_folders(self.folder)
+            if not self.runs:
+                raise SourceError(f"{uri.raw}: '{self.folder}' is not a recording (missing recording.json) nor a "
+                                  "folder of runs (sub-folders with one)")
+        self.records: list[dict] = []  # each with "_dir": the run folder its files are relative to
+        self.skipped, self.partial_tail = 0, False
+        for run in self.runs:
+            self.header = self._header(run / "recording.json")
+            records, skipped, partial = read_index(run / "index.jsonl", uri)
+            self.records += [{**rec, "_dir": run} for rec in records]
+            self.skipped += skipped
+            self.partial_tail |= partial
+        self.sensor_meta = self.header.get("sensor", {})
+        if len(self.runs) > 1 or self.runs[0] != self.folder:
+            self.sensor_meta = {**self.sensor_meta, "runs": [r.name for r in self.runs]}
+        super().__init__(uri)
+
+    def _header(self, head_path: Path) -> dict[str, Any]:
         try:
-            self.header = json.loads(head_path.read_text())
-            fmt, version = self.header["format"], int(self.header["version"])
-            self.units = float(self.header["depth_units_per_m"])
+            header = json.loads(head_path.read_text())
+            fmt, version = header["format"], int(header["version"])
+            units = float(header["depth_units_per_m"])
         except (ValueError, KeyError, TypeError):
             raise SourceError(f"'{head_path}': not a recording header (format, version, depth_units_per_m)") from None
         if fmt != FORMAT or version > VERSION:
             raise SourceError(f"'{head_path}': format {fmt!r} version {version}; this kit reads {FORMAT!r} "
                               f"up to version {VERSION}")
-        self.sensor_meta = self.header.get("sensor", {})
-        self.records, self.skipped, self.partial_tail = read_index(self.folder / "index.jsonl", uri)
-        super().__init__(uri)
+        if getattr(self, "units", units) != units:
+            raise SourceError(f"'{head_path}': depth_units_per_m {units:g} differs from the other runs' "
+                              f"{self.units:g}")
+        self.units = units
+        return header
 
     def _count(self) -> int:
         return len(self.records)
 
     def _read(self, i: int) -> Frame:
         rec = self.records[i]
-        f = self.folder
+        f = rec["_dir"]
         rgb = read_rgb(f / rec["rgb"])
         sparse = read_depth(f / rec["sparse"], self.units)
         gt = read_depth(f / rec["gt"], self.units) if rec.get("gt") else None

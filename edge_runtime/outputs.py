@@ -16,7 +16,7 @@ PREDICTION_SCALE = 1000  # predictions are stored in millimetres (uint16: up to 
 
 class LiveOutputs:
     def __init__(self, record: str | None, predictions: str | None, preview: str | None, manifest: dict[str, Any],
-                 *, background: bool = True, report=print):
+                 *, background: bool = True, report=print, append: bool = False):
         from proxytta_edge.adapters.recording import RecordingWriter
 
         self._report = report
@@ -31,7 +31,7 @@ class LiveOutputs:
         if record:  # last: nothing to undo if the folders above fail
             # a live loop must not wait for the disk: a full queue drops frames (counted), never blocks
             self.writer = RecordingWriter(record, sensor_meta={"bundle_input": manifest["input"]},
-                                          background=background, block=False)
+                                          background=background, block=False, append=append)
 
     @property
     def dropped(self) -> int:

@@ -103,9 +103,13 @@ def _run_options() -> list[Option]:
                "after a restart; a refused file is moved aside to NAME.rejected-TIME",
                example="/var/lib/proxytta/state.safetensors"),
         Option("state_every", int, 100, "frames between state saves (and always at shutdown)", min=1, example=100),
-        Option("record", str, None, "also record the incoming frames to this folder (folder: format; frames are "
-               "dropped and counted when the disk falls behind)"),
-        Option("predictions", str, None, "save each prediction as a 16-bit PNG (millimetres) in this folder"),
+        Option("record", str, None, "also record the incoming frames into this folder, one run folder per start "
+               "(RECORD/run-YYYYMMDDTHHMMSSZ, folder: format; folder:RECORD reads every run; frames are dropped and "
+               "counted when the disk falls behind)"),
+        Option("predictions", str, None, "save each prediction as a 16-bit PNG (millimetres) in this folder, in "
+               "the run's folder (PREDICTIONS/RUN/NNNNNN.png)"),
+        Option("append", bool, False, "record and predictions: continue one recording and one numbering in the "
+               "folders themselves across restarts, instead of a run folder per start"),
         Option("preview", str, None, "write a preview video (RGB | depth) to this .avi/.mp4 file"),
         Option("frames", int, None, "stop after N frames", min=1),
         Option("status_every_s", float, 1.0, "seconds between status lines", min=0, min_inclusive=False,

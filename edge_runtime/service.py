@@ -97,6 +97,8 @@ class Service:
         self.state_saves = 0
         self.last_save_frame: int | None = None
         self.rss_mb: list[tuple[int, float]] = []  # (frames, MB) at each status line
+        self.run_id: str | None = None  # this start's folder inside record / predictions (None: append)
+        self.prediction_offset = 0  # append: the number of the first prediction this start writes
         self._pump_thread: threading.Thread | None = None
 
     # -- stop ------------------------------------------------------------------------------------------------
@@ -187,8 +189,6 @@ class Service:
         end early (the state is saved first)."""
         from proxytta_edge.adapters import open_source
 
-        from .outputs import LiveOutputs
-
         o = self.opts
         if not o.source:
             raise KitError("no source: give --source URI or [run] source in the config")
@@ -200,7 +200,7 @@ class Service:
         failure: BaseException | None = None
         self._pump_thread = None
         try:
-            self.outputs = LiveOutputs(o.record, o.predictions, o.preview, manifest, report=self._err)
+            self.outputs = self._open_outputs(manifest)
             self.source = open_source(o.source)
             if self.stop_event.is_set():
                 self.source.stop()
@@ -215,6 +215,29 @@ class Service:
         finally:
             self._shutdown(failure)
         return 0
+
+    def _open_outputs(self, manifest: dict[str, Any]) -> Any:
+        """Each start writes into run folders of its own (RECORD/RUN, PREDICTIONS/RUN), so a restart never meets
+        the last run's files; `append` continues the folders themselves (the recording's index, the predictions'
+        numbering after the highest one there)."""
+        from proxytta_edge.adapters.recording import new_run_id
+
+        from .outputs import LiveOutputs
+
+        o = self.opts
+        record, predictions = o.record, o.predictions
+        if o.append:
+            self.run_id = None
+            if predictions and Path(predictions).is_dir():
+                numbers = [int(p.stem) for p in Path(predictions).glob("*.png") if p.stem.isdigit()]
+                self.prediction_offset = max(numbers, default=-1) + 1
+        elif record or predictions:
+            self.run_id = new_run_id(record, predictions)
+            record = record and str(Path(record) / self.run_id)
+            predictions = predictions and str(Path(predictions) / self.run_id)
+            self._err(f"run {self.run_id}: " + ", ".join(f"{what} in {path}" for what, path in
+                                                        (("recording", record), ("predictions", predictions)) if path))
+        return LiveOutputs(record, predictions, o.preview, manifest, report=self._err, append=o.append)
 
     def _pump(self, source: Any, frames: queue.Queue) -> None:
         """Read the source on this thread, so the loop never blocks inside it."""
@@ -273,7 +296,7 @@ class Service:
             self.consecutive_failures = 0
             self.processed += 1
             window_frames += 1
-            self.outputs.write(item, f, res.depth, n)
+            self.outputs.write(item, f, res.depth, self.prediction_offset + n)
             for ev in res.events:
                 self._err(f"frame {ev.frame}: {ev.kind}: {ev.detail}")
             if self.on_frame is not None:

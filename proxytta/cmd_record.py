@@ -13,6 +13,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--source", required=True, help="source URI (oak://, cam:0, cam:0+serial:..., or any recorded URI)")
     p.add_argument("--out", required=True, help="recording folder to create (replay it with folder:OUT)")
     p.add_argument("--frames", type=int, default=None, help="stop after N frames (default: until Ctrl-C / the end)")
+    p.add_argument("--append", action="store_true", help="continue the recording already in --out (numbering goes "
+                   "on after its last complete frame) instead of refusing a folder that holds one")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -40,7 +42,8 @@ def run(args: argparse.Namespace) -> int:
         source = state["source"] = open_source(args.source)
         try:
             # frames are encoded and written on the writer's thread; `block`: every frame is kept
-            with RecordingWriter(args.out, sensor_meta={"source": args.source}, background=True, block=True) as w:
+            with RecordingWriter(args.out, sensor_meta={"source": args.source}, background=True, block=True,
+                                 append=args.append) as w:
                 for frame in source:
                     if state["stopped"]:
                         break

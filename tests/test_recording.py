@@ -111,6 +111,36 @@ def test_crash_leftovers_still_read(tmp_path):
     np.testing.assert_array_equal(src[2].rgb, frames[2].rgb)
 
 
+def test_append_after_a_crash_cuts_the_partial_line_and_numbers_on(tmp_path):
+    """Appending to a recording whose writer was killed mid-append: the partial tail line goes, numbering resumes
+    after the last committed frame (its orphaned files are overwritten), and the reader sees one stream."""
+    frames = _record(tmp_path, 3)
+    index = tmp_path / "index.jsonl"
+    lines = index.read_bytes().split(b"\n")
+    index.write_bytes(b"\n".join(lines[:2]) + b"\n" + lines[2][:20])  # frame 2's line cut short
+    rng = np.random.default_rng(9)
+    more = [_frame(10 + i, rng) for i in range(2)]
+    with RecordingWriter(tmp_path, sensor_meta={}, append=True) as w:
+        assert w.count == 2
+        for f in more:
+            w.write(f)
+    src = open_source(f"folder:{tmp_path}")
+    assert not src.partial_tail and [r["n"] for r in src.records] == [0, 1, 2, 3]
+    assert [f.index for f in src] == [frames[0].index, frames[1].index, more[0].index, more[1].index]
+    np.testing.assert_array_equal(src[2].rgb, more[0].rgb)
+    assert json.loads((tmp_path / "recording.json").read_text())["frames"] == 4
+
+
+def test_a_folder_of_runs_reads_as_one_stream_and_names_its_runs(tmp_path):
+    a, b = _record(tmp_path / "run-20260101T000000Z", 2), _record(tmp_path / "run-20260101T000001Z", 1)
+    src = open_source(f"folder:{tmp_path}")
+    assert [f.index for f in src] == [f.index for f in a + b]
+    assert src.info()["sensor"]["runs"] == ["run-20260101T000000Z", "run-20260101T000001Z"]
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(SourceError, match="nor a folder of runs"):
+        open_source(f"folder:{tmp_path / 'empty'}")
+
+
 def test_killed_writer_leaves_completed_frames(tmp_path):
     """A real crash: SIGKILL a process while it records, then read what it left."""
     code = f"""

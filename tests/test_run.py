@@ -78,7 +78,7 @@ def test_run_end_to_end_on_camera_plus_lidar(tmp_path, video, lidar_pty, capsys)
     assert code == 0, out.err
     assert "done: 4 frames" in out.out
     assert state.stat().st_size > 0 and "state saved" in out.err
-    pngs = sorted(preds.glob("*.png"))
+    pngs = sorted(preds.glob("run-*/*.png"))  # in this start's run folder
     assert len(pngs) == 4
     depth_mm = cv2.imread(str(pngs[0]), cv2.IMREAD_UNCHANGED)
     assert depth_mm.dtype == np.uint16 and depth_mm.shape == (240, 320) and depth_mm.max() > 0
@@ -212,3 +212,14 @@ def test_a_config_only_threads_reaches_the_onnxruntime_pool(tiny_bundle, tmp_pat
     assert res.returncode == 0, res.stderr[-2000:]
     report = json.loads(res.stdout.strip().splitlines()[-1])
     assert report == {"code": 0, "shared": True, "threads": 1}
+
+
+def test_record_refuses_a_recording_folder_unless_it_appends(tmp_path, capsys):
+    from tests.conftest import TINY_STREAM
+
+    out = tmp_path / "rec"
+    assert main(["record", "--source", TINY_STREAM, "--out", str(out), "--frames", "2"]) == 0
+    assert main(["record", "--source", TINY_STREAM, "--out", str(out), "--frames", "2"]) == 1
+    assert "already holds a recording" in capsys.readouterr().err
+    assert main(["record", "--source", TINY_STREAM, "--out", str(out), "--frames", "3", "--append"]) == 0
+    assert [f.index for f in open_source(f"folder:{out}")] == [0, 1, 0, 1, 2]

@@ -255,3 +255,83 @@ def test_a_second_signal_exits_at_once(sig):
     assert time.monotonic() - t0 < 15 and "still running" not in proc.stdout
     assert f"first: {sig.name} received True" in proc.stdout
     assert f"second {sig.name}: exiting at once" in proc.stderr
+
+
+def _files(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_two_runs_with_the_same_record_and_predictions_both_start_and_keep_the_first_runs_files(tiny_bundle,
+                                                                                                 tmp_path):
+    """A restarted service (systemd) meets the folders of its last run: each start records and predicts into a
+    run folder of its own, the first run's files stay byte for byte, folder:RECORD reads both runs in order."""
+    from proxytta_edge.adapters import open_source
+
+    rec, preds = tmp_path / "rec", tmp_path / "pred"
+    opts = options(tiny_bundle, source=STREAM.format(n=3), record=str(rec), predictions=str(preds), method="lz")
+    first, _ = quiet_service(opts)
+    assert first.run() == 0
+    before_rec, before_pred = _files(rec), _files(preds)
+    second, lines = quiet_service(opts)
+    assert second.run() == 0
+    assert first.run_id != second.run_id and f"run {second.run_id}: recording in {rec / second.run_id}" in lines[0]
+    after_rec, after_pred = _files(rec), _files(preds)
+    assert {k: after_rec[k] for k in before_rec} == before_rec and {k: after_pred[k] for k in before_pred} == before_pred
+    assert sorted(p.name for p in (preds / second.run_id).glob("*.png")) == ["000000.png", "000001.png", "000002.png"]
+    frames = list(open_source(f"folder:{rec}"))
+    assert [f.index for f in frames] == [0, 1, 2, 0, 1, 2]
+    assert len(open_source(f"folder:{rec / first.run_id}")) == 3
+
+
+def test_append_continues_one_recording_and_one_numbering_across_starts(tiny_bundle, tmp_path):
+    from proxytta_edge.adapters import open_source
+
+    rec, preds = tmp_path / "rec", tmp_path / "pred"
+    opts = options(tiny_bundle, source=STREAM.format(n=3), record=str(rec), predictions=str(preds), method="lz",
+                   append=True)
+    for _ in range(2):
+        service, _ = quiet_service(opts)
+        assert service.run() == 0 and service.run_id is None
+    assert sorted(p.name for p in preds.glob("*.png")) == [f"{k:06d}.png" for k in range(6)]
+    src = open_source(f"folder:{rec}")
+    assert [r["n"] for r in src.records] == list(range(6)) and [f.index for f in src] == [0, 1, 2] * 2
+    assert json.loads((rec / "recording.json").read_text())["frames"] == 6
+
+
+def test_kill_9_mid_run_then_a_restart_keeps_the_state_and_the_recording(tiny_bundle, tmp_path):
+    """SIGKILL (no handler runs) a real `proxytta run` that records and saves its state every two frames; what it
+    left must serve the next start: the state resumes, the killed run's recording reads (every committed frame
+    whole), and the restart records a run of its own beside it without touching it."""
+    from proxytta_edge.adapters import open_source
+
+    state, rec = tmp_path / "state.safetensors", tmp_path / "rec"
+    cmd = [sys.executable, "-m", "proxytta_edge.cli", "run", "--bundle", str(tiny_bundle), "--method", "lz",
+           "--state", str(state), "--state-every", "2", "--record", str(rec), "--status-every-s", "0.2"]
+    err_log = tmp_path / "stderr.log"
+    with open(err_log, "w") as err_fh:
+        proc = subprocess.Popen([*cmd, "--source", STREAM.format(n=100000)], stdout=subprocess.PIPE, stderr=err_fh,
+                                text=True, cwd=REPO)
+    try:
+        deadline, line = time.monotonic() + 120, ""
+        while "state saved at" not in line and time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            assert line or proc.poll() is None, err_log.read_text()
+        time.sleep(1.0)  # past a commit of the recording (every 0.5 s)
+        proc.kill()
+        proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == -signal.SIGKILL
+    (killed,) = list(rec.iterdir())
+    kept = _files(killed)
+    frames = list(open_source(f"folder:{killed}"))
+    assert len(frames) >= 1 and all(f.rgb.shape == (48, 64, 3) for f in frames)
+    res = subprocess.run([*cmd, "--source", STREAM.format(n=3), "--frames", "3"], capture_output=True, text=True,
+                         cwd=REPO, timeout=120)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert f"state: resumed from {state}" in res.stderr
+    assert {k: v for k, v in _files(killed).items() if k in kept} == kept
+    runs = sorted(rec.iterdir())
+    assert len(runs) == 2 and len(open_source(f"folder:{runs[1]}")) == 3
+    assert len(open_source(f"folder:{rec}")) == len(frames) + 3
