@@ -342,6 +342,30 @@ class Bundle:
         return PARITY_FILE in self.manifest["files"]
 
 
+def parity_failure(bundle: Bundle) -> str | None:
+    """The checks the bundle failed at export (its manifest's `parity.ok` is false), or None: it passed them, or
+    it was exported without them."""
+    parity = bundle.manifest.get("parity") or {}
+    if parity.get("ok", True):
+        return None
+    return "; ".join(parity.get("failed") or []) or "checks not named"
+
+
+def require_verified(bundle: Bundle, allow: bool = False, report: Callable[[str], None] | None = None) -> Bundle:
+    """The bundle, if it passed its checks at export. One that failed them is refused (BundleError) unless
+    `allow`; then `report` hears a one-line warning. `proxytta run` refuses (--allow-unverified), replay warns,
+    bench refuses a temporary bundle it exported."""
+    why = parity_failure(bundle)
+    if why is None:
+        return bundle
+    text = f"{bundle.path}: this bundle failed its checks at export ({why})"
+    if not allow:
+        raise BundleError(f"{text}; re-export it (proxytta export), or pass --allow-unverified to use it anyway")
+    if report is not None:
+        report(f"warning: {text}; its results are not verified")
+    return bundle
+
+
 def load_bundle(path: str | Path, check_hashes: bool = True) -> Bundle:
     """Open a bundle folder, refusing a wrong schema or any missing/altered file (BundleError, one line)."""
     folder = Path(path)

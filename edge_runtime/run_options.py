@@ -89,6 +89,8 @@ def _run_options() -> list[Option]:
                "bundle); proxytta | bn-adapt-loss (full bundle)", example="proxytta-fast"),
         Option("presets", str, None, "a JSON/TOML preset file (proxytta tune --presets) replacing the bundle's "
                "method presets"),
+        Option("allow_unverified", bool, False, "run a bundle whose checks failed at export (its manifest's "
+               "parity.ok is false); refused otherwise"),
         Option("mode", str, "adapt-then-predict", "adapt-then-predict (the paper's protocol) or low-latency (the "
                "last step's forward pass is the prediction: no extra pass)", choices=MODES,
                example="adapt-then-predict"),

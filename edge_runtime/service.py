@@ -135,7 +135,7 @@ class Service:
     # -- set-up ----------------------------------------------------------------------------------------------
     def build_engine(self) -> Any:
         """Bundle, method and engine, and the resumed state: everything before a device is opened."""
-        from .bundle import load_bundle
+        from .bundle import load_bundle, require_verified
         from .engine import Engine
 
         o = self.opts
@@ -143,7 +143,7 @@ class Service:
             import torch
 
             torch.set_num_threads(o.threads)
-        bundle = load_bundle(o.bundle or self.default_bundle)
+        bundle = require_verified(load_bundle(o.bundle or self.default_bundle), o.allow_unverified, self._err)
         method = resolve_method(bundle, o.method, o.overrides, o.presets)
         self.engine = Engine(bundle, method, mode=o.mode, providers=o.providers.split(",") if o.providers else None,
                              threads=o.threads, budget_ms=o.budget_ms, guard=o.guard_config(),

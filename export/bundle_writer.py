@@ -5,7 +5,8 @@ checked against); trace and export the graphs; write graphs (with metadata_props
 state and parity data into a staging folder; optionally the fp16/int8 predict graphs with their measured
 accuracy; the manifest with every file's sha256; then the checks of `proxytta verify`, run on the staged
 bundle, give the parity figures of the manifest. The staging folder replaces the output folder last, so an
-interrupted export never leaves a half bundle under the real name."""
+interrupted export never leaves a half bundle under the real name, and only if the checks passed: a bundle that
+failed them is kept beside it as OUT.failed (`--force` puts it in place all the same)."""
 from __future__ import annotations
 
 import datetime as _dt
@@ -309,13 +310,13 @@ def export_bundle(model: EdgeDC, heads: ProxyHeads | None, height: int, width: i
                   variants: Iterable[str] = VARIANTS, fp16: bool = False, int8_calib: str | None = None,
                   opset: int | None = None, parity_uri: str | None = None, parity_frames: int = PARITY_FRAMES_STORED,
                   progress: bool = True, max_rel_change: float = DEFAULT_MAX_REL_CHANGE,
-                  presets_from: str | Path | None = None) -> "ExportResult":
-    """Export a bundle folder; returns its path, manifest and the verify checks run on it.
+                  presets_from: str | Path | None = None, force: bool = False) -> "ExportResult":
+    """Export a bundle folder; returns its path, manifest and the verify checks run on it. A bundle that fails
+    the checks is kept beside `out` (OUT.failed, `ExportResult.path`) and `out` is left as it was, unless
+    `force`.
     `presets_from`: a bundle exported from the same weights whose tuned presets (and the record of what chose them)
     the new bundle keeps, e.g. when a kit version re-exports a model in faster graph forms."""
     from tqdm import tqdm
-
-    from proxytta_edge.edge_runtime.verify import parity_figures, run_checks
 
     t0 = time.perf_counter()
     opset = DEFAULT_OPSET if opset is None else opset
@@ -389,20 +390,38 @@ def export_bundle(model: EdgeDC, heads: ProxyHeads | None, height: int, width: i
         atomic_write_text(staging / MANIFEST, json.dumps(manifest, indent=2))
         bar.update()
         step("verify")
-        checks = run_checks(load_bundle(staging))
-        manifest["parity"] = parity_figures(checks)
-        manifest["parity"]["data"] = parity_uri
-        atomic_write_text(staging / MANIFEST, json.dumps(manifest, indent=2))
+        path, checks = finish_bundle(staging, out, manifest, parity_uri, force)
         bar.update()
-        for f in staging.iterdir():  # atomic_path's temporary files are private (0600); a bundle is shared
-            f.chmod(0o644)
-        staging.chmod(0o755)
-        _swap_in(staging, out)
     finally:
         bar.close()
         for leftover in out.parent.glob(f".{out.name}.staging-{os.getpid()}"):
             shutil.rmtree(leftover, ignore_errors=True)
-    return ExportResult(out, manifest, checks, time.perf_counter() - t0)
+    return ExportResult(path, manifest, checks, time.perf_counter() - t0)
+
+
+def failed_path(out: str | Path) -> Path:
+    """Where an export whose checks failed is kept: beside `out`, as OUT.failed."""
+    out = Path(out)
+    return out.parent / f"{out.name}.failed"
+
+
+def finish_bundle(staging: Path, out: Path, manifest: dict[str, Any], parity_uri: str,
+                  force: bool = False) -> tuple[Path, list]:
+    """Run verify's checks on the staged bundle, write their figures into its manifest, and move it in place: to
+    `out` when every check passed (or `force`), else beside it (`failed_path`), so that a good bundle at `out`
+    stays as it was. (the bundle's final folder, the checks)."""
+    from proxytta_edge.edge_runtime.verify import parity_figures, run_checks
+
+    checks = run_checks(load_bundle(staging))
+    manifest["parity"] = parity_figures(checks)
+    manifest["parity"]["data"] = parity_uri
+    atomic_write_text(staging / MANIFEST, json.dumps(manifest, indent=2))
+    for f in staging.iterdir():  # atomic_path's temporary files are private (0600); a bundle is shared
+        f.chmod(0o644)
+    staging.chmod(0o755)
+    target = out if manifest["parity"]["ok"] or force else failed_path(out)
+    _swap_in(staging, target)
+    return target, checks
 
 
 def _tuned_presets(source: str | Path, model: EdgeDC) -> dict[str, Any]:

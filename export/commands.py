@@ -34,6 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "240x320; default 2)")
     parser.add_argument("--presets-from", metavar="BUNDLE", help="keep the tuned presets of this bundle, exported from "
                         "the same weights (checked), e.g. re-exporting bundles/default with a newer kit")
+    parser.add_argument("--force", action="store_true", help="put the bundle at --out even if its checks fail "
+                        "(default: a failing bundle is kept beside it as OUT.failed and --out is left as it was)")
     parser.add_argument("--quiet", action="store_true", help="no progress display")
 
 
@@ -53,7 +55,8 @@ def run(args: argparse.Namespace) -> int:
     result = export_bundle(model, heads, args.height, args.width, args.out, variants=variants, fp16=args.fp16,
                            int8_calib=args.calib if args.int8 else None, opset=args.opset, parity_uri=args.parity,
                            parity_frames=args.parity_frames, progress=not args.quiet,
-                           max_rel_change=args.max_accuracy_loss / 100, presets_from=args.presets_from)
+                           max_rel_change=args.max_accuracy_loss / 100, presets_from=args.presets_from,
+                           force=args.force)
     m = result.manifest
     sizes = ", ".join(f"{name} {g['size_bytes'] / 1e6:.2f} MB" for name, g in m["graphs"].items())
     print(f"wrote {result.path} in {result.seconds:.0f} s: {sizes}")
@@ -72,7 +75,9 @@ def run(args: argparse.Namespace) -> int:
         return 1
     if not result.ok:
         failed = [c.name for c in result.checks if not c.ok]
-        print(f"proxytta export: the bundle was written but failed: {'; '.join(failed)}", file=sys.stderr)
+        where = (f"written to {result.path} (--force)" if args.force else
+                 f"kept at {result.path}; {args.out} is as it was (--force puts a failing bundle there)")
+        print(f"proxytta export: the bundle failed its checks ({'; '.join(failed)}); {where}", file=sys.stderr)
         return 1
     print(f"next:\n  proxytta verify {result.path}\n  proxytta info {result.path}\n  proxytta replay --bundle {result.path}")
     return 0

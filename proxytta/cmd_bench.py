@@ -303,7 +303,7 @@ def _size_rows(args: argparse.Namespace, bundle, model, heads, todo: list[tuple[
     exported into a temp folder for every size the bundle is not."""
     from proxytta_edge.adapters import open_source
     from proxytta_edge.edge_runtime.bench import frame_flops, save_frames
-    from proxytta_edge.edge_runtime.bundle import load_bundle
+    from proxytta_edge.edge_runtime.bundle import load_bundle, require_verified
     from proxytta_edge.edge_runtime.methods import methods_from_manifest
     from proxytta_edge.export.bundle_writer import export_bundle
 
@@ -316,8 +316,8 @@ def _size_rows(args: argparse.Namespace, bundle, model, heads, todo: list[tuple[
             else:
                 t = time.perf_counter()
                 out = Path(tmp) / f"b{h}x{w}"
-                export_bundle(model, heads, h, w, out, variants=("fast",), parity_uri=args.data, progress=False)
-                b, exported_s = load_bundle(out), time.perf_counter() - t
+                res = export_bundle(model, heads, h, w, out, variants=("fast",), parity_uri=args.data, progress=False)
+                b, exported_s = require_verified(load_bundle(res.path)), time.perf_counter() - t
             with open_source(args.data, size=f"{h}x{w}") as src:
                 n = len(src)
                 frames = [src[i % n] for i in range(args.worker_frames)]

@@ -48,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
     from proxytta_edge.adapters.corruptions import parse_list
     from proxytta_edge.adapters.errors import KitError
     from proxytta_edge.edge_runtime.baselines import BASELINE_METHODS, BaselineBackend
-    from proxytta_edge.edge_runtime.bundle import load_bundle
+    from proxytta_edge.edge_runtime.bundle import load_bundle, require_verified
     from proxytta_edge.edge_runtime.presets import load_presets
     from proxytta_edge.edge_runtime.replay import format_robustness, format_table, replay, robustness
     from proxytta_edge.edge_runtime.report import write_report
@@ -74,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
             raise KitError(f"--corruptions with a --data URI that already has corrupt= (use --corrupt-sparse for "
                            f"corrupt_sparse): {args.data}")
     set_threads(args.threads)
-    bundle = load_bundle(args.bundle)
+    bundle = require_verified(load_bundle(args.bundle), allow=True, report=lambda s: print(s, file=sys.stderr))
     networks = ",".join(n for n in names if n not in BASELINE_METHODS)
     resolved = iter(resolve_methods(bundle, networks, args, presets=load_presets(args.presets) if args.presets
                                     else None) if networks else [])

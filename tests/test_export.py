@@ -150,9 +150,8 @@ def test_ort_gradients_equal_reference(exported, method, variant):
     assert cos >= 0.9999, cos
 
 
-def test_perturbed_weight_in_adapt_step_is_caught(exported, tmp_path, capsys):
-    folder = tmp_path / "bad"
-    shutil.copytree(exported[0], folder)
+def _perturb_adapt_step(folder: Path) -> None:
+    """Scale the output conv of adapt_step.onnx by 1.05 and re-hash it: a wrong graph with a consistent manifest."""
     path = folder / "adapt_step.onnx"
     m = onnx.load(str(path))
     convs = {n.input[1] for n in m.graph.node if n.op_type == "Conv"}
@@ -164,6 +163,12 @@ def test_perturbed_weight_in_adapt_step_is_caught(exported, tmp_path, capsys):
     init.CopyFrom(numpy_helper.from_array((w * 1.05).astype(np.float32), init.name))
     onnx.save(m, str(path))
     _rehash(folder, "adapt_step.onnx")
+
+
+def test_perturbed_weight_in_adapt_step_is_caught(exported, tmp_path, capsys):
+    folder = tmp_path / "bad"
+    shutil.copytree(exported[0], folder)
+    _perturb_adapt_step(folder)
     failed = [c.name for c in verify(folder, finite_differences=False) if not c.ok]
     assert any(n.startswith("adapt_step.onnx") and "depth" in n for n in failed), failed
     assert main(["verify", str(folder), "--no-fd"]) == 1
@@ -195,3 +200,37 @@ def test_wrong_gradient_is_caught_by_finite_differences_alone(exported, tmp_path
     assert failed and all("finite-diff" in n and n.startswith("adapt_step.onnx ") for n in failed), failed
     fd = next(c for c in checks if c.name.startswith("adapt_step.onnx grad_adapted_feature finite-diff"))
     assert 0.05 < fd.value < 0.2
+
+
+def _tree(folder: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
+
+
+def test_a_bundle_that_fails_its_checks_is_kept_beside_out_which_stays_as_it_was(exported, tmp_path, capsys):
+    """The export's last step (finish_bundle: verify's checks on the staged bundle, then the move) on a staged
+    bundle with a wrong adapt_step: it goes to OUT.failed and the good bundle at OUT keeps every byte; `run`
+    refuses the failed one unless --allow-unverified, replay warns; --force puts it at OUT all the same."""
+    from proxytta_edge.export.bundle_writer import failed_path, finish_bundle
+
+    out, staging = tmp_path / "good", tmp_path / ".good.staging"
+    shutil.copytree(exported[0], out)
+    before = _tree(out)
+    shutil.copytree(exported[0], staging)
+    _perturb_adapt_step(staging)
+    manifest = json.loads((staging / "manifest.json").read_text())
+    path, checks = finish_bundle(staging, out, manifest, TINY_STREAM)
+    assert path == failed_path(out) == tmp_path / "good.failed" and not staging.exists()
+    assert not all(c.ok for c in checks) and _tree(out) == before
+    assert json.loads((path / "manifest.json").read_text())["parity"]["ok"] is False
+    run = ["run", "--bundle", str(path), "--source", TINY_STREAM, "--frames", "1", "--method", "lz"]
+    assert main(run) == 1
+    err = capsys.readouterr().err
+    assert "failed its checks at export (adapt_step.onnx" in err and "--allow-unverified" in err
+    assert main([*run, "--allow-unverified"]) == 0
+    assert "warning: " in capsys.readouterr().err
+    assert main(["replay", "--bundle", str(path), "--data", TINY_STREAM, "--methods", "lz", "--frames", "2",
+                 "--quiet"]) == 0
+    assert "warning: " in capsys.readouterr().err and "failed its checks at export" in err
+    shutil.copytree(path, staging)
+    forced, _ = finish_bundle(staging, out, manifest, TINY_STREAM, force=True)
+    assert forced == out and json.loads((out / "manifest.json").read_text())["parity"]["ok"] is False
