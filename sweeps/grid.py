@@ -7,6 +7,8 @@ make another method (lz-lsm with w_proxy > 0 is proxytta-fast); `none` takes no 
 what decides its figures, so a method that ignores a swept value is computed once for all its values."""
 from __future__ import annotations
 
+import dataclasses
+import functools
 import hashlib
 import itertools
 import json
@@ -24,7 +26,9 @@ METHOD_PARAMS: dict[str, type] = {"lr": float, "inner_iter": int, "w_z": float, 
 MODES = ("adapt-then-predict", "low-latency")
 SWEPT = (*METHOD_PARAMS, "mode", "corruptions")
 TOML_KEYS = ("bundle", "data", "methods", "trials", "frames", "threads", "grid")
-CELL_FORMAT = 1  # bump when what a cell computes changes, so stored cells of the old kind are not reused
+CELL_FORMAT = 2  # bump when what a cell computes changes, so stored cells of the old kind are not reused
+# the code a cell's figures come from (frames in, the runtime, the engine factory): its hash is part of every key
+KIT_CODE = ("adapters", "edge_runtime", "defaults.py", "sweeps/cell.py")
 
 
 class GridError(KitError):
@@ -185,13 +189,105 @@ def effective(base: MethodSpec, setting: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in setting.items() if k not in METHOD_PARAMS or applies(k, base)}
 
 
-def cell_key(bundle_hash: str, data: str, spec: MethodSpec, mode: str, trial: int, frames: int | None) -> str:
-    """sha256 of what decides a cell's figures: the bundle's files, the stream, the method's full settings (not its
-    description), the mode, the trial and the frame limit."""
+def cell_key(bundle_hash: str, data: str, spec: MethodSpec, mode: str, trial: int, frames: int | None,
+             context: dict[str, Any] | None = None) -> str:
+    """sha256 of what decides a cell's figures: the bundle's files, the stream (its URI with the path absolute, and
+    the identity of what is on disk there), the method's full settings (not its description), the mode, the trial,
+    the frame limit, and the `context` of the sweep (`sweep_context`: the kit's version and code, the guard and
+    monitor settings, the threads)."""
     method = {k: v for k, v in spec.to_dict().items() if k != "description"}
-    blob = json.dumps({"cell": CELL_FORMAT, "bundle": bundle_hash, "data": data, "method": method, "mode": mode,
-                       "trial": trial, "frames": frames, "backend": "onnx", "precision": "fp32"}, sort_keys=True)
+    data = absolute_uri(data)
+    blob = json.dumps({"cell": CELL_FORMAT, "bundle": bundle_hash, "data": data, "data_identity": data_identity(data),
+                       "method": method, "mode": mode, "trial": trial, "frames": frames, "backend": "onnx",
+                       "precision": "fp32", "context": context or {}}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:24]
+
+
+def _uri_path(uri: str) -> tuple[str, str, str] | None:
+    scheme, sep, rest = uri.partition(":")
+    if not sep or not re.fullmatch(r"[a-z0-9-]+", scheme):
+        return None
+    path, q, query = rest.partition("?")
+    return scheme, path, q + query
+
+
+def absolute_uri(uri: str) -> str:
+    """The URI with its path made absolute where it names something on disk: `tum:data/fr1` and
+    `tum:/home/me/data/fr1` are one stream, and a worker in another folder reads the same files."""
+    parts = _uri_path(uri)
+    if parts is None or not parts[1]:
+        return uri
+    scheme, path, query = parts
+    p = Path(path).expanduser()
+    if p.is_absolute() or not p.exists():
+        return uri
+    return f"{scheme}:{p.resolve()}{query}"
+
+
+def data_identity(uri: str) -> list[Any] | None:
+    """What tells one recording on disk from another under the same path: name, size and mtime of the path and of
+    its entries (and of each run's index, the file a recording grows by); None for a source not on disk."""
+    parts = _uri_path(uri)
+    p = Path(parts[1]).expanduser() if parts and parts[1] else None
+    if p is None or not p.exists():
+        return None
+
+    def stat(q: Path) -> list[Any]:
+        st = q.stat()
+        return [q.relative_to(p).as_posix() if q != p else ".", st.st_size, st.st_mtime_ns]
+
+    if p.is_file():
+        return [stat(p)]
+    entries = sorted(p.iterdir())
+    indexes = [e / "index.jsonl" for e in entries if (e / "index.jsonl").is_file()]
+    return [stat(q) for q in [p, *entries, *indexes]]
+
+
+def kit_fingerprint(root: Path | None = None) -> dict[str, str]:
+    """The kit's version and the sha256 of the source a cell runs (KIT_CODE, under `root`: the installed package by
+    default, hashed once per process), so that a cell computed by other code is never reused."""
+    from importlib import metadata
+
+    try:
+        version = metadata.version("proxytta-edge")
+    except metadata.PackageNotFoundError:
+        version = "unknown"
+    return {"version": version, "code": _code_hash(root) if root is not None else _installed_code_hash()}
+
+
+@functools.cache
+def _installed_code_hash() -> str:
+    import proxytta_edge
+
+    return _code_hash(Path(proxytta_edge.__file__).resolve().parent.parent)
+
+
+def _code_hash(root: Path) -> str:
+    h = hashlib.sha256()
+    for rel in KIT_CODE:
+        top = _package_dir(root, rel)
+        for f in sorted(top.rglob("*.py")) if top.is_dir() else [top]:
+            h.update(f.relative_to(top.parent).as_posix().encode() + b"\0" + f.read_bytes())
+    return h.hexdigest()[:24]
+
+
+def _package_dir(root: Path, rel: str) -> Path:
+    """Where a KIT_CODE entry lives: the installed layout (proxytta_edge/edge_runtime) or the checkout's
+    (edge_runtime, proxytta/defaults.py)."""
+    for candidate in (root / "proxytta_edge" / rel, root / rel, root / "proxytta" / rel):
+        if candidate.exists():
+            return candidate
+    raise KitError(f"the kit's source '{rel}' is not under {root}")
+
+
+def sweep_context(threads: int) -> dict[str, Any]:
+    """What every cell of a sweep shares and its figures depend on: the kit (version and code), the guard and
+    monitor settings the cells run with (the engine's defaults), the intra-op threads."""
+    from proxytta_edge.edge_runtime.guard import GuardConfig
+    from proxytta_edge.edge_runtime.monitor import MonitorConfig
+
+    return {"kit": kit_fingerprint(), "guard": dataclasses.asdict(GuardConfig()),
+            "monitor": dataclasses.asdict(MonitorConfig()), "threads": threads}
 
 
 def bundle_hash(manifest: dict[str, Any]) -> str:
@@ -209,17 +305,18 @@ def expand(grid: Grid, table: dict[str, MethodSpec], bhash: str) -> tuple[list[C
     bases = {name: get_method(name, table=table) for name in grid.methods}
     cells: dict[str, Cell] = {}
     index: list[dict[str, Any]] = []
+    context = sweep_context(grid.threads)
     corruptions = [parse_corruption(c) for c in grid.values.get("corruptions", ["none"])]
     for stream in grid.data:
         for corruption in corruptions:
-            data = with_corruption(stream, corruption)
+            data = with_corruption(absolute_uri(stream), corruption)
             for setting in settings(grid):
                 for name, base in bases.items():
                     spec = method_for(base, setting)
                     mode = setting.get("mode", "adapt-then-predict")
                     keys = []
                     for trial in range(grid.trials):
-                        key = cell_key(bhash, data, spec, mode, trial, grid.frames)
+                        key = cell_key(bhash, data, spec, mode, trial, grid.frames, context)
                         keys.append(key)
                         cells.setdefault(key, Cell(key, data, stream, corruption, spec.to_dict(), mode, trial,
                                                    grid.frames))

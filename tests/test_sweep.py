@@ -193,3 +193,47 @@ def test_a_worker_reads_a_stream_once_for_all_its_cells_and_replays_the_same(tin
     plain = replay(TINY_STREAM, [spec], engine_factory(bundle, ns), **kw)
     cached = replay(TINY_STREAM, [spec], engine_factory(bundle, ns), open_stream=cell.cached_stream(4), **kw)
     assert [r["mae_mm"] for r in cached.rows] == [r["mae_mm"] for r in plain.rows] and len(plain.rows) == 4
+
+
+def test_a_cell_key_changes_with_the_kit_the_settings_the_threads_and_the_recording(tmp_path, monkeypatch):
+    """A stored cell is reused only when everything its figures come from is the same: the kit's code (a copy of
+    its sources with one engine line changed gives another key), the guard and monitor settings, the threads,
+    and what is on disk under the stream's path (a relative and an absolute path to it are one stream)."""
+    import shutil
+
+    from proxytta_edge.adapters.frame import Frame  # noqa: F401  (the recording below is written by the kit)
+    from proxytta_edge.adapters.recording import RecordingWriter
+    from proxytta_edge.adapters import open_source
+    from proxytta_edge.edge_runtime.methods import get_method
+    from proxytta_edge.sweeps.grid import CELL_FORMAT, cell_key, kit_fingerprint, sweep_context
+
+    assert CELL_FORMAT >= 2
+    repo = Path(__file__).resolve().parents[1]
+    kit = tmp_path / "kit"
+    for rel in ("adapters", "edge_runtime", "sweeps", "proxytta"):
+        shutil.copytree(repo / rel, kit / rel, ignore=shutil.ignore_patterns("__pycache__"))
+    before = kit_fingerprint(kit)
+    engine = kit / "edge_runtime" / "engine.py"
+    engine.write_text(engine.read_text() + "\n# a change of the engine\n")
+    assert kit_fingerprint(kit)["code"] != before["code"] and kit_fingerprint(kit)["version"] == before["version"]
+
+    rec = tmp_path / "data" / "rec"
+    with RecordingWriter(rec, sensor_meta={}) as w:
+        for f in list(open_source(TINY_STREAM))[:2]:
+            w.write(f)
+    spec = get_method("lz")
+    ctx = sweep_context(1)
+
+    def key(data: str = f"folder:{rec}", context=ctx) -> str:
+        return cell_key("h", data, spec, "adapt-then-predict", 0, None, context)
+
+    k0 = key()
+    assert key(context={**ctx, "kit": {**ctx["kit"], "code": kit_fingerprint(kit)["code"]}}) != k0
+    assert key(context={**ctx, "guard": {**ctx["guard"], "window": ctx["guard"]["window"] + 1}}) != k0
+    assert key(context={**ctx, "monitor": {**ctx["monitor"], "every": 0}}) != k0
+    assert key(context=sweep_context(2)) != k0
+    monkeypatch.chdir(tmp_path)
+    assert key("folder:data/rec") == k0  # the folder it means, not the text typed
+    with RecordingWriter(rec, sensor_meta={}, append=True) as w:  # the same path, another recording
+        w.write(open_source(TINY_STREAM)[2])
+    assert key() != k0
