@@ -2,12 +2,29 @@
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
-DEFAULT_BUNDLE = REPO / "bundles" / "default"
-DEFAULT_MODEL = REPO / "models" / "default"
+HOME_ENV = "PROXYTTA_HOME"  # a folder holding bundles/default and models/default, searched first
+
+
+def shipped(kind: str) -> Path:
+    """The shipped default bundle (`kind` "bundles") or model ("models"), wherever the kit is installed. Searched
+    in order: $PROXYTTA_HOME/KIND/default; the checkout (an editable install); the package data of an installed
+    wheel (proxytta_edge/KIND/default, in site-packages); PREFIX/KIND/default of deploy/install.sh and the
+    Dockerfiles (/opt/proxytta). The first that exists; else the checkout's path, which the loader then names."""
+    here = Path(__file__).resolve().parent
+    home = os.environ.get(HOME_ENV)
+    candidates = [Path(home) / kind / "default"] if home else []
+    candidates += [REPO / kind / "default", here / kind / "default", Path("/opt/proxytta") / kind / "default"]
+    return next((c for c in candidates if (c / ("manifest.json" if kind == "bundles" else "config.json")).is_file()),
+                REPO / kind / "default")
+
+
+DEFAULT_BUNDLE = shipped("bundles")
+DEFAULT_MODEL = shipped("models")
 # the built-in sample: a synthetic indoor stream with fog, a domain the model was not trained on
 SAMPLE_STREAM = "synthetic:indoor?shift=fog&strength=0.6&frames=30&seed=2024"
 
