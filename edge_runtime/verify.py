@@ -4,7 +4,8 @@ Checks (each a row: check, value, threshold, pass/fail):
 - every graph passes onnx.checker; no BatchNormalization runs in training mode anywhere (the full variant's batch
   statistics are computed by explicit ops); in forward-only and fast graphs every BN normalises with constant
   running statistics;
-- parity with the torch outputs stored in parity.safetensors, chained as on the device: encode on the stored
+- parity with the torch outputs stored in parity.safetensors (the model as trained, BatchNorms not folded), at
+  the optimisation level the device runs (PARITY_OPT_LEVEL "all"), chained as on the device: encode on the stored
   frame (sampled outputs), proxy_target on the stored adapted null feature, adapt_step and predict on the stored
   adapted feature with the ORT features: max relative error of depth, absolute error of each loss term,
   cosine and relative L2 of dL/da and (full) of the BN affine gradients;
@@ -38,10 +39,14 @@ GRAD_COSINE = 0.9999
 GRAD_REL_L2 = 1e-3
 FD_MEDIAN_REL = 5e-2
 FD_DIRECTIONS = 6
-# onnxruntime's "basic" optimisations only (constant folding, redundant nodes): what is checked is the exported
-# graph. The "all" level's blocked-layout kernels change the float rounding, and a handful of ReLU masks flipping on
-# that noise can push one frame's dL/da to 8e-4 relative L2 (measured, full variant) against 4e-5 at "basic".
-PARITY_OPT_LEVEL = "basic"
+# The level the device runs (Bundle.session's default, "all": fusions and blocked-layout conv kernels on the
+# rewritten graphs), against torch's eager outputs of the model as trained (BatchNorms not folded, export/
+# bundle_writer.py), so that a wrong fold, a wrong rewrite (export/ort_forms.py, hoist.py) or an "all"-level
+# rewrite that changes results fails here. Tolerances for that level: its kernels round differently from torch's,
+# and where a ReLU mask flips on that noise one frame's dL/da can reach 8e-4 relative L2 (measured, full
+# variant), hence GRAD_REL_L2 1e-3; everything else measured below 1e-5 relative (the shipped 240×320 bundle:
+# depth 1.3e-6, encode 6.1e-7, p_t 3.7e-7, losses 4.5e-8 absolute, dL/da 2.5e-4 and BN gradients 2.4e-5 rel L2).
+PARITY_OPT_LEVEL = "all"
 FD_STEPS = (1e-4, 3e-5, 1e-5)  # steps h, set so that h·⟨g, v⟩ (the linear change of the loss) is this fraction of |L|
 
 

@@ -110,11 +110,14 @@ class _Reference:
         self.encode = encode_spec(model, pool0)
         pool0 = self._base_pool(frames[0], encode=self.encode)
         self.pool0 = pool0
-        self.specs: dict[str, list[GraphSpec]] = {}
+        self.specs: dict[str, list[GraphSpec]] = {}  # what is traced (the fast variant's BNs folded into convs)
+        self.reference: dict[str, list[GraphSpec]] = {}  # what the graphs are checked against: the model unfolded
         for v in self.variants:
             pt = proxy_target_spec(model, heads, v, pool0)
             pv = {**pool0, **run_spec(pt, pool0)}
             self.specs[v] = [pt, adapt_step_spec(model, heads, v, pv), predict_spec(model, v, pv)]
+            self.reference[v] = [proxy_target_spec(model, heads, v, pool0, fold=False),
+                                 adapt_step_spec(model, heads, v, pv, fold=False), predict_spec(model, v, pv, fold=False)]
         self.frames = frames
 
     def _base_pool(self, frame: Any, encode: GraphSpec | None) -> dict[str, torch.Tensor]:
@@ -132,7 +135,7 @@ class _Reference:
         """(the frame's pool with encode outputs, {variant: outputs of proxy_target, adapt_step, predict})."""
         pool = self._base_pool(frame, self.encode)
         per_variant = {}
-        for v, (pt, step, pred) in self.specs.items():
+        for v, (pt, step, pred) in self.reference.items():
             pv = {**pool, **run_spec(pt, pool)}
             out = {"p_t": pv["p_t"], **run_spec(step, pv)}
             per_variant[v] = out

@@ -90,12 +90,13 @@ def fold_batchnorms(model: EdgeDC) -> EdgeDC:
     return m
 
 
-def graph_model(model: EdgeDC, variant: str) -> EdgeDC:
+def graph_model(model: EdgeDC, variant: str, fold: bool = True) -> EdgeDC:
     """The model a variant's proxy_target / adapt_step / predict graph is traced from: the fast variant's frozen
     BatchNorms folded into their convs (onnxruntime fuses them at load anyway), so that all three hold the same conv
-    weights and the frame-invariant work they share is computed once, in encode (export/hoist.py)."""
+    weights and the frame-invariant work they share is computed once, in encode (export/hoist.py). `fold=False`:
+    the variant as trained, BatchNorms apart (the reference the exported graphs are checked against)."""
     m = variant_model(model, variant)
-    return fold_batchnorms(m) if variant == "fast" else m
+    return fold_batchnorms(m) if variant == "fast" and fold else m
 
 
 def bn_param_names(model: EdgeDC, only: set[str] | None = None) -> list[str]:
@@ -180,9 +181,10 @@ def encode_spec(model: EdgeDC, pool: dict[str, torch.Tensor]) -> GraphSpec:
     return GraphSpec("encode", "fast", encode, _pick(pool, ENCODE_INPUTS), list(ENCODE_OUTPUTS))
 
 
-def proxy_target_spec(model: EdgeDC, heads: ProxyHeads, variant: str, pool: dict[str, torch.Tensor]) -> GraphSpec:
+def proxy_target_spec(model: EdgeDC, heads: ProxyHeads, variant: str, pool: dict[str, torch.Tensor],
+                      fold: bool = True) -> GraphSpec:
     """(a_null, d4, d8[, the BN affine the proxy path uses]) → p_t."""
-    m = graph_model(model, variant)
+    m = graph_model(model, variant, fold)
     h = copy.deepcopy(heads).eval().requires_grad_(False)
     names, alpha = [], []
     if variant == "full":
@@ -198,9 +200,10 @@ def proxy_target_spec(model: EdgeDC, heads: ProxyHeads, variant: str, pool: dict
     return GraphSpec("proxy_target", variant, proxy_target, inputs, list(PROXY_OUTPUTS))
 
 
-def adapt_step_spec(model: EdgeDC, heads: ProxyHeads, variant: str, pool: dict[str, torch.Tensor]) -> GraphSpec:
+def adapt_step_spec(model: EdgeDC, heads: ProxyHeads, variant: str, pool: dict[str, torch.Tensor],
+                    fold: bool = True) -> GraphSpec:
     """(a, features, loss constants, p_t, loss weights[, BN affine]) → loss, terms, depth, dL/da[, dL/dBN]."""
-    m = graph_model(model, variant)
+    m = graph_model(model, variant, fold)
     h = copy.deepcopy(heads).eval().requires_grad_(False)
     full = variant == "full"
     names, stats = _full_inputs(m) if full else ([], [])
@@ -223,9 +226,9 @@ def adapt_step_spec(model: EdgeDC, heads: ProxyHeads, variant: str, pool: dict[s
     return GraphSpec("adapt_step", variant, adapt_step, inputs, outputs)
 
 
-def predict_spec(model: EdgeDC, variant: str, pool: dict[str, torch.Tensor]) -> GraphSpec:
+def predict_spec(model: EdgeDC, variant: str, pool: dict[str, torch.Tensor], fold: bool = True) -> GraphSpec:
     """(a, features[, BN affine]) → depth."""
-    m = graph_model(model, variant)
+    m = graph_model(model, variant, fold)
     full = variant == "full"
     names = sum(_full_inputs(m), []) if full else []
     call = _Call(m)

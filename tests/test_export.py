@@ -234,3 +234,46 @@ def test_a_bundle_that_fails_its_checks_is_kept_beside_out_which_stays_as_it_was
     shutil.copytree(path, staging)
     forced, _ = finish_bundle(staging, out, manifest, TINY_STREAM, force=True)
     assert forced == out and json.loads((out / "manifest.json").read_text())["parity"]["ok"] is False
+
+
+def _traced_and_reference_depth(model, heads, frame) -> tuple[torch.Tensor, torch.Tensor]:
+    from proxytta_edge.export.bundle_writer import _Reference
+    from proxytta_edge.export.onnx_export import run_spec
+
+    ref = _Reference(model, heads, ["fast"], [frame])
+    pool = ref._base_pool(frame, ref.encode)
+    (pt, step, _), (pt_ref, step_ref, _) = ref.specs["fast"], ref.reference["fast"]
+    traced = run_spec(step, {**pool, **run_spec(pt, pool)})["depth"]
+    return traced, run_spec(step_ref, {**pool, **run_spec(pt_ref, pool)})["depth"]
+
+
+def test_parity_is_checked_against_the_unfolded_model_so_a_wrong_fold_fails(monkeypatch):
+    """The graphs are traced from the fast variant with its BatchNorms folded into the convs; parity's reference is
+    the model as trained. The right fold agrees with it within verify's depth tolerance; a fold 1 % off in one conv
+    does not (with a folded reference it would have agreed with itself)."""
+    from proxytta_edge.edge_runtime.verify import DEPTH_MAX_REL, depth_max_rel
+    from proxytta_edge.export import onnx_export
+
+    model, heads = tiny_model()
+    frame = open_source(TINY_STREAM)[0]
+    traced, reference = _traced_and_reference_depth(model, heads, frame)
+    assert depth_max_rel(traced.numpy(), reference.numpy()) <= DEPTH_MAX_REL
+    right = onnx_export.fold_batchnorms
+
+    def wrong_fold(m):
+        m = right(m)
+        conv = next(c for c in m.modules() if isinstance(c, torch.nn.Conv2d) and c.out_channels <= 4)
+        conv.weight.mul_(1.01)
+        return m
+
+    monkeypatch.setattr(onnx_export, "fold_batchnorms", wrong_fold)
+    traced, reference = _traced_and_reference_depth(model, heads, frame)
+    assert depth_max_rel(traced.numpy(), reference.numpy()) > DEPTH_MAX_REL
+
+
+def test_verify_runs_the_graphs_at_the_level_the_device_runs(exported):
+    from proxytta_edge.edge_runtime.verify import parity_checks
+
+    b = load_bundle(exported[0])
+    parity_checks(b)
+    assert {key[3] for key in b._sessions} == {"all"}  # (file, providers, threads, opt_level): Bundle.session's default
