@@ -327,10 +327,10 @@ def test_kill_9_mid_run_then_a_restart_keeps_the_state_and_the_recording(tiny_bu
     kept = _files(killed)
     frames = list(open_source(f"folder:{killed}"))
     assert len(frames) >= 1 and all(f.rgb.shape == (48, 64, 3) for f in frames)
-    res = subprocess.run([*cmd, "--source", STREAM.format(n=3), "--frames", "3"], capture_output=True, text=True,
-                         cwd=REPO, timeout=120)
-    assert res.returncode == 0, res.stderr[-2000:]
-    assert f"state: resumed from {state}" in res.stderr
+    restart, lines = quiet_service(options(tiny_bundle, source=STREAM.format(n=3), state=str(state), record=str(rec),
+                                           method="lz"))
+    assert restart.run() == 0
+    assert f"state: resumed from {state}" in "\n".join(lines)
     assert {k: v for k, v in _files(killed).items() if k in kept} == kept
     runs = sorted(rec.iterdir())
     assert len(runs) == 2 and len(open_source(f"folder:{runs[1]}")) == 3
