@@ -14,6 +14,9 @@ counting, the stop and the outputs:
 - State: resumed at start (weights, optimiser moments and step; the configured hyperparameters stay); a refused
   file (corrupt, other bundle or method) is moved aside to NAME.rejected-TIME, never overwritten; saved
   atomically every `state_every` frames and at shutdown.
+- Outputs: each start records and predicts into a run folder of its own (RECORD/RUN, PREDICTIONS/RUN), so a
+  restart never meets the last run's files; `append` continues one recording and one numbering instead.
+- Bundle: one whose checks failed at export is refused unless `allow_unverified` (bundle.require_verified).
 """
 from __future__ import annotations
 
