@@ -36,7 +36,7 @@ from proxytta_edge.adapters import open_source
 from proxytta_edge.adapters.errors import KitError
 
 from .bench import frame_flops, graph_feeds, matmul_peak_gflops, paired_share_of_peak, save_frames
-from .bundle import Bundle, load_bundle, shared_thread_pool
+from .bundle import Bundle, load_bundle, require_verified, shared_thread_pool
 from .engine import Engine
 from .methods import MethodSpec, methods_from_manifest
 from .metrics import depth_metrics
@@ -55,7 +55,7 @@ class References(Protocol):
 
     def weights(self, backend: Any) -> dict[str, Any]: ...
 
-    def export_for_size(self, height: int, width: int, out: Path, parity_uri: str) -> None: ...
+    def export_for_size(self, height: int, width: int, out: Path, parity_uri: str) -> Path: ...
 
 
 @dataclass(frozen=True)
@@ -271,8 +271,9 @@ def _size_rows(opts: BenchOptions, bundle: Bundle, refs: References, method: str
                 b, exported_s = bundle, None
             else:
                 t = time.perf_counter()
-                refs.export_for_size(h, w, Path(tmp) / f"b{h}x{w}", opts.data)
-                b, exported_s = load_bundle(Path(tmp) / f"b{h}x{w}"), time.perf_counter() - t
+                path = refs.export_for_size(h, w, Path(tmp) / f"b{h}x{w}", opts.data)
+                # a temporary bundle that failed its checks is refused, never timed
+                b, exported_s = require_verified(load_bundle(path)), time.perf_counter() - t
             with open_source(opts.data, size=f"{h}x{w}") as src:
                 frames = [src[i % len(src)] for i in range(opts.worker_frames)]
             frames_file = str(Path(tmp) / f"frames{h}x{w}.safetensors")

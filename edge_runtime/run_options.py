@@ -19,6 +19,7 @@ from typing import Any, Iterable
 from proxytta_edge.adapters.errors import KitError
 
 from .guard import GuardConfig
+from .monitor import MonitorConfig
 
 MODES = ("adapt-then-predict", "low-latency")
 PRECISIONS = ("fp32", "fp16", "int8")
@@ -88,6 +89,8 @@ def _run_options() -> list[Option]:
                "bundle); proxytta | bn-adapt-loss (full bundle)", example="proxytta-fast"),
         Option("presets", str, None, "a JSON/TOML preset file (proxytta tune --presets) replacing the bundle's "
                "method presets"),
+        Option("allow_unverified", bool, False, "run a bundle whose checks failed at export (its manifest's "
+               "parity.ok is false); refused otherwise"),
         Option("mode", str, "adapt-then-predict", "adapt-then-predict (the paper's protocol) or low-latency (the "
                "last step's forward pass is the prediction: no extra pass)", choices=MODES,
                example="adapt-then-predict"),
@@ -102,9 +105,13 @@ def _run_options() -> list[Option]:
                "after a restart; a refused file is moved aside to NAME.rejected-TIME",
                example="/var/lib/proxytta/state.safetensors"),
         Option("state_every", int, 100, "frames between state saves (and always at shutdown)", min=1, example=100),
-        Option("record", str, None, "also record the incoming frames to this folder (folder: format; frames are "
-               "dropped and counted when the disk falls behind)"),
-        Option("predictions", str, None, "save each prediction as a 16-bit PNG (millimetres) in this folder"),
+        Option("record", str, None, "also record the incoming frames into this folder, one run folder per start "
+               "(RECORD/run-YYYYMMDDTHHMMSSZ, folder: format; folder:RECORD reads every run; frames are dropped and "
+               "counted when the disk falls behind)"),
+        Option("predictions", str, None, "save each prediction as a 16-bit PNG (millimetres) in this folder, in "
+               "the run's folder (PREDICTIONS/RUN/NNNNNN.png)"),
+        Option("append", bool, False, "record and predictions: continue one recording and one numbering in the "
+               "folders themselves across restarts, instead of a run folder per start"),
         Option("preview", str, None, "write a preview video (RGB | depth) to this .avi/.mp4 file"),
         Option("frames", int, None, "stop after N frames", min=1),
         Option("status_every_s", float, 1.0, "seconds between status lines", min=0, min_inclusive=False,
@@ -166,19 +173,10 @@ def _dataclass_options(cls: type, section: str, ranges: dict[str, dict[str, Any]
     return out
 
 
-def _monitor_config() -> type | None:
-    try:
-        from .monitor import MonitorConfig
-    except ImportError:
-        return None
-    return MonitorConfig
-
-
-_MONITOR = _monitor_config()
-SECTIONS = ("run", "method", "guard") + (("monitor",) if _MONITOR is not None else ())
+SECTIONS = ("run", "method", "guard", "monitor")
 OPTIONS: list[Option] = (_run_options() + _method_options()
                          + _dataclass_options(GuardConfig, "guard", _GUARD_RANGES, _GUARD_EXAMPLE)
-                         + (_dataclass_options(_MONITOR, "monitor", _MONITOR_RANGES) if _MONITOR else []))
+                         + _dataclass_options(MonitorConfig, "monitor", _MONITOR_RANGES))
 BY_SECTION: dict[str, dict[str, Option]] = {s: {o.name: o for o in OPTIONS if o.section == s} for s in SECTIONS}
 ENGINE_OPTIONS = ("mode", "threads", "providers", "budget_ms", "precision")  # shared with replay and bench
 
@@ -201,13 +199,13 @@ class RunOptions:
     def guard_config(self) -> GuardConfig:
         return GuardConfig(**self.guard)
 
-    def monitor_config(self) -> Any:
-        return _MONITOR(**self.monitor) if _MONITOR is not None else None
+    def monitor_config(self) -> MonitorConfig:
+        return MonitorConfig(**self.monitor)
 
     @classmethod
     def defaults(cls) -> "RunOptions":
         sec = {s: {o.name: o.default for o in BY_SECTION[s].values()} for s in SECTIONS}
-        return cls(sec["run"], {}, sec["guard"], sec.get("monitor", {}))
+        return cls(sec["run"], {}, sec["guard"], sec["monitor"])
 
 
 def check(section: str, name: str, value: Any, where: str) -> None:
@@ -298,24 +296,19 @@ def render_config_example() -> str:
     return "\n".join(lines)
 
 
-if __name__ == "__main__":
-    print(render_config_example(), end="")
 
-
-def method_table(bundle: Any, presets: Any = None) -> dict[str, Any]:
-    """The methods a run can choose: the bundle's presets, with those of a preset file (`--presets`: its path,
-    or the {name: MethodSpec} table edge_runtime.presets.load_presets read from it) on top."""
-    from .methods import method_table as builtin_table, methods_from_manifest
+def bundle_methods(bundle: Any, presets: Any = None) -> dict[str, Any]:
+    """The methods a run of `bundle` can choose: the bundle's presets (methods.method_table: the kit's built-in
+    presets of a profile, where the manifest has none), with those of a preset file (`--presets`: its path, or
+    the {name: MethodSpec} table edge_runtime.presets.load_presets read from it) on top."""
+    from .methods import method_table, methods_from_manifest
+    from .presets import load_presets
 
     m = bundle.manifest
-    table = methods_from_manifest(m["presets"]) if m.get("presets") else builtin_table(m["profile"]["name"])
+    table = methods_from_manifest(m["presets"]) if m.get("presets") else method_table(m["profile"]["name"])
     if isinstance(presets, dict):
         table = {**table, **presets}
     elif presets:
-        try:
-            from .presets import load_presets
-        except ImportError:
-            raise OptionError(f"--presets {presets}: this kit has no preset files (edge_runtime/presets.py)") from None
         table = {**table, **load_presets(presets)}
     return table
 
@@ -326,5 +319,9 @@ def resolve_method(bundle: Any, name: str, overrides: dict[str, Any], presets: A
 
     for key, value in overrides.items():
         check("method", key, value, f"[method] {key}")
-    spec = get_method(name.strip(), table=method_table(bundle, presets))
+    spec = get_method(name.strip(), table=bundle_methods(bundle, presets))
     return spec.with_overrides(**(overrides if spec.name != "none" else {}))
+
+
+if __name__ == "__main__":
+    print(render_config_example(), end="")

@@ -14,11 +14,13 @@ counting, the stop and the outputs:
 - State: resumed at start (weights, optimiser moments and step; the configured hyperparameters stay); a refused
   file (corrupt, other bundle or method) is moved aside to NAME.rejected-TIME, never overwritten; saved
   atomically every `state_every` frames and at shutdown.
+- Outputs: each start records and predicts into a run folder of its own (RECORD/RUN, PREDICTIONS/RUN), so a
+  restart never meets the last run's files; `append` continues one recording and one numbering instead.
+- Bundle: one whose checks failed at export is refused unless `allow_unverified` (bundle.require_verified).
 """
 from __future__ import annotations
 
 import contextlib
-import inspect
 import os
 import queue
 import signal
@@ -42,14 +44,13 @@ class ServiceError(KitError):
 
 
 def frame_errors() -> tuple[type[BaseException], ...]:
-    """The exceptions a frame may raise without ending the service: onnxruntime's (Fail, InvalidArgument,
-    RuntimeException, EPFail, ... all derive from Exception alone), OpenCV's, numeric and value errors, and
-    the kit's own (a malformed frame)."""
+    """The exceptions a frame may raise without ending the service: onnxruntime's (bundle.ort_error_types,
+    self-tested once per process), OpenCV's, numeric and value errors, and the kit's own (a malformed frame)."""
     import cv2
-    from onnxruntime.capi import onnxruntime_pybind11_state as ort_state
 
-    ort = [c for c in vars(ort_state).values() if inspect.isclass(c) and issubclass(c, Exception)]
-    return (ValueError, RuntimeError, ArithmeticError, KitError, cv2.error, *ort)
+    from .bundle import ort_error_types
+
+    return (ValueError, RuntimeError, ArithmeticError, KitError, cv2.error, *ort_error_types())
 
 
 class _End:
@@ -99,6 +100,8 @@ class Service:
         self.state_saves = 0
         self.last_save_frame: int | None = None
         self.rss_mb: list[tuple[int, float]] = []  # (frames, MB) at each status line
+        self.run_id: str | None = None  # this start's folder inside record / predictions (None: append)
+        self.prediction_offset = 0  # append: the number of the first prediction this start writes
         self._pump_thread: threading.Thread | None = None
 
     # -- stop ------------------------------------------------------------------------------------------------
@@ -135,7 +138,7 @@ class Service:
     # -- set-up ----------------------------------------------------------------------------------------------
     def build_engine(self) -> Any:
         """Bundle, method and engine, and the resumed state: everything before a device is opened."""
-        from .bundle import load_bundle
+        from .bundle import load_bundle, require_verified
         from .engine import Engine
 
         o = self.opts
@@ -143,14 +146,11 @@ class Service:
             import torch
 
             torch.set_num_threads(o.threads)
-        bundle = load_bundle(o.bundle or self.default_bundle)
+        bundle = require_verified(load_bundle(o.bundle or self.default_bundle), o.allow_unverified, self._err)
         method = resolve_method(bundle, o.method, o.overrides, o.presets)
-        kwargs: dict[str, Any] = dict(mode=o.mode, providers=o.providers.split(",") if o.providers else None,
-                                      threads=o.threads, budget_ms=o.budget_ms, guard=o.guard_config(),
-                                      predict_precision=o.precision)
-        if "monitor" in inspect.signature(Engine).parameters and o.monitor_config() is not None:
-            kwargs["monitor"] = o.monitor_config()
-        self.engine = Engine(bundle, method, **kwargs)
+        self.engine = Engine(bundle, method, mode=o.mode, providers=o.providers.split(",") if o.providers else None,
+                             threads=o.threads, budget_ms=o.budget_ms, guard=o.guard_config(),
+                             predict_precision=o.precision, monitor=o.monitor_config())
         if o.state:
             self._resume(o.state)
         return self.engine
@@ -192,8 +192,6 @@ class Service:
         end early (the state is saved first)."""
         from proxytta_edge.adapters import open_source
 
-        from .outputs import LiveOutputs
-
         o = self.opts
         if not o.source:
             raise KitError("no source: give --source URI or [run] source in the config")
@@ -205,7 +203,7 @@ class Service:
         failure: BaseException | None = None
         self._pump_thread = None
         try:
-            self.outputs = LiveOutputs(o.record, o.predictions, o.preview, manifest, report=self._err)
+            self.outputs = self._open_outputs(manifest)
             self.source = open_source(o.source)
             if self.stop_event.is_set():
                 self.source.stop()
@@ -220,6 +218,29 @@ class Service:
         finally:
             self._shutdown(failure)
         return 0
+
+    def _open_outputs(self, manifest: dict[str, Any]) -> Any:
+        """Each start writes into run folders of its own (RECORD/RUN, PREDICTIONS/RUN), so a restart never meets
+        the last run's files; `append` continues the folders themselves (the recording's index, the predictions'
+        numbering after the highest one there)."""
+        from proxytta_edge.adapters.recording import new_run_id
+
+        from .outputs import LiveOutputs
+
+        o = self.opts
+        record, predictions = o.record, o.predictions
+        if o.append:
+            self.run_id = None
+            if predictions and Path(predictions).is_dir():
+                numbers = [int(p.stem) for p in Path(predictions).glob("*.png") if p.stem.isdigit()]
+                self.prediction_offset = max(numbers, default=-1) + 1
+        elif record or predictions:
+            self.run_id = new_run_id(record, predictions)
+            record = record and str(Path(record) / self.run_id)
+            predictions = predictions and str(Path(predictions) / self.run_id)
+            self._err(f"run {self.run_id}: " + ", ".join(f"{what} in {path}" for what, path in
+                                                        (("recording", record), ("predictions", predictions)) if path))
+        return LiveOutputs(record, predictions, o.preview, manifest, report=self._err, append=o.append)
 
     def _pump(self, source: Any, frames: queue.Queue) -> None:
         """Read the source on this thread, so the loop never blocks inside it."""
@@ -278,7 +299,7 @@ class Service:
             self.consecutive_failures = 0
             self.processed += 1
             window_frames += 1
-            self.outputs.write(item, f, res.depth, n)
+            self.outputs.write(item, f, res.depth, self.prediction_offset + n)
             for ev in res.events:
                 self._err(f"frame {ev.frame}: {ev.kind}: {ev.detail}")
             if self.on_frame is not None:

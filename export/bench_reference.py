@@ -49,9 +49,10 @@ class TorchReferences:
                 out[f"bn.{path}.{attr}"] = getattr(bn, attr).detach()
         return out
 
-    def export_for_size(self, height: int, width: int, out: Path, parity_uri: str) -> None:
-        """A fast-variant bundle of the same model for another input size."""
+    def export_for_size(self, height: int, width: int, out: Path, parity_uri: str) -> Path:
+        """A fast-variant bundle of the same model for another input size; returns where it was written (beside
+        `out` when it failed its checks, see bundle_writer.export_bundle)."""
         from .bundle_writer import export_bundle
 
-        export_bundle(self.model, self.heads, height, width, out, variants=("fast",), parity_uri=parity_uri,
-                      progress=False)
+        return export_bundle(self.model, self.heads, height, width, out, variants=("fast",), parity_uri=parity_uri,
+                             progress=False).path

@@ -17,6 +17,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="folder: the kit's own format (default); rosbag: a ROS 2 bag folder, MCAP storage "
                         "(read back with rosbag:OUT?...)")
     p.add_argument("--frames", type=int, default=None, help="stop after N frames (default: until Ctrl-C / the end)")
+    p.add_argument("--append", action="store_true", help="continue the recording already in --out (numbering goes "
+                   "on after its last complete frame) instead of refusing a folder that holds one")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -65,9 +67,14 @@ def run(args: argparse.Namespace) -> int:
 
 def _writer(args: argparse.Namespace) -> Any:
     if args.format == "rosbag":
+        from proxytta_edge.adapters.errors import KitError
         from proxytta_edge.adapters.rosbag_writer import RosbagWriter
 
+        if args.append:
+            raise KitError("record: --append continues the kit's folder format only; a rosbag recording is "
+                           "written whole (use --format folder, or a new --out)")
         return RosbagWriter(args.out, sensor_meta={"source": args.source})
     from proxytta_edge.adapters.recording import RecordingWriter
 
-    return RecordingWriter(args.out, sensor_meta={"source": args.source}, background=True, block=True)
+    return RecordingWriter(args.out, sensor_meta={"source": args.source}, background=True, block=True,
+                           append=args.append)

@@ -29,6 +29,10 @@ def run(args: argparse.Namespace) -> int:
 
     # a bad config or option fails here, before any device is opened
     opts = merge(args, load_config(args.config) if args.config else None)
+    if getattr(args, "shared_pool", False):  # sized by the merged options: a config-only `threads` counts
+        from proxytta_edge.edge_runtime.bundle import use_shared_thread_pool
+
+        use_shared_thread_pool(opts.threads, report=lambda s: print(s, file=sys.stderr))
     service = Service(opts, default_bundle=DEFAULT_BUNDLE)
     viewer = open_viewer(args.rerun)
     if viewer is not None:  # one call per frame, on the loop's thread (Service's on_frame hook)
