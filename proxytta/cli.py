@@ -16,7 +16,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("info", "proxytta_edge.edge_runtime.cmd_info", "show a bundle: graphs, sizes, inputs/outputs by role, presets, figures"),
     ("replay", "proxytta_edge.cmd_replay", "evaluate adaptation methods on a recorded stream (the main command)"),
     ("run", "proxytta_edge.cmd_run", "adapt live on a camera / range sensor, with status lines and saved state"),
-    ("record", "proxytta_edge.cmd_record", "record any source to the kit's folder: format"),
+    ("record", "proxytta_edge.cmd_record", "record any source: the kit's folder format, or a ROS 2 bag (MCAP)"),
     ("bench", "proxytta_edge.cmd_bench", "time the edge runtime against the pure-torch reference, side by side"),
     ("sweep", "proxytta_edge.cmd_sweep", "a replay grid (streams × methods × trials × settings) on Ray, resumable, with a report"),
     ("tune", "proxytta_edge.cmd_tune", "choose each method's preset from a sweep: a preset file or a new bundle"),
