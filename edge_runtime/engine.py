@@ -20,33 +20,29 @@ over to the next frame (DUA), exactly as export/reference.py does.
 
 Performance notes (measured with `proxytta bench`): the torch side runs its few small ops (a 3×3 conv and its
 weight gradient, ~1 ms) on one thread, because torch's OpenMP team on a busy small CPU stalls at every barrier
-(the layer's conv took 30 ms with 2 threads, 1.2 ms with 1, while another process held the cores); Adam is a
-re-implementation of torch.optim.Adam's CPU update (same ops, bit-identical weights, same state_dict) and the
-layer's backward calls autograd's engine directly (`_backward`), because a torch.optim optimiser imports
-torch._dynamo and torch.autograd.backward imports sympy on first use: together 62 MB of the runtime's resident
-memory and most of its first-frame time.
+(the layer's conv took 30 ms with 2 threads, 1.2 ms with 1, while another process held the cores); Adam and
+the layer's backward avoid torch.optim and torch.autograd.backward's imports (optimizer.py).
 """
 from __future__ import annotations
 
-import contextlib
 import copy
 import hashlib
 import json
 import time
 from dataclasses import dataclass, field
-from typing import Any, Iterator
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
 
 from .bundle import (BN_ALPHA, BN_BATCH_PREFIX, BN_PREFIX, BN_STAT_SUFFIXES, FEATURES, HOISTED_PREFIX,
                      LOSS_CONSTANTS, Bundle, rgb_to_input, sparse_to_input)
-from .guard import DivergenceGuard, Event, GuardConfig
+from .guard import DivergenceGuard, Event, GuardConfig, fit_loss
 from .layer import make_adaptation_layer
 from .methods import MethodSpec
 from .monitor import AccuracyMonitor, MonitorConfig
-from .statefile import (StateError, check_identity, load_optimizer_tensors, load_state, optimizer_tensors,
-                        save_state)
+from .optimizer import Adam, backward, backward_function, torch_threads
+from .statefile import StateError, load_engine_state, save_engine_state
 
 MODES = ("adapt-then-predict", "low-latency")
 STAGES = ("encode", "proxy_target", "adapt_step", "backward_optimizer", "predict", "monitor")
@@ -59,8 +55,16 @@ class FrameResult:
     timings_ms: dict[str, float]  # per stage, and "total"
     steps: int  # inner steps actually applied
     events: list[Event] = field(default_factory=list)
-    # probe frames only: heldout_err_adapted_mm, heldout_err_source_mm, heldout_points (monitor.py)
+    # probe frames only: heldout_err_adapted_mm, heldout_err_source_mm, heldout_points; when judged also
+    # heldout_p, heldout_worse_share, monitor_action (monitor.py)
     monitor: dict[str, float] | None = None
+
+
+class Frame(NamedTuple):
+    """What encode gives once a frame: the image feature (torch view), the decoder features, the loss constants."""
+    image_feature: torch.Tensor
+    feats: dict[str, np.ndarray]
+    constants: dict[str, np.ndarray]
 
 
 @dataclass
@@ -73,17 +77,22 @@ class EngineStats:
     restores: int = 0  # rollbacks + resets to source, by the guard or the monitor
     rollbacks: int = 0  # to the last good snapshot
     sparse_skipped: int = 0
-    frames_undone: int = 0  # steps undone because the loss rose within the frame
+    frames_adapted: int = 0  # frames whose steps were kept
+    frames_undone: int = 0  # frames whose steps were undone: the weights they delivered fitted worse
     snapshots: int = 0
     monitor_probes: int = 0
     monitor_actions: int = 0
     paused_frames: int = 0
+    lr_scale: float = 1.0  # the monitor's learning-rate scale at the last frame
     events: list[Event] = field(default_factory=list)
 
+    COUNTERS = ("frames", "steps", "nan_steps", "budget_skipped", "budget_shortened", "restores", "rollbacks",
+                "sparse_skipped", "frames_adapted", "frames_undone", "snapshots", "monitor_probes", "monitor_actions",
+                "paused_frames")
+
     def to_dict(self) -> dict[str, Any]:
-        counters = ("frames", "steps", "nan_steps", "budget_skipped", "budget_shortened", "restores", "rollbacks",
-                    "sparse_skipped", "frames_undone", "snapshots", "monitor_probes", "monitor_actions", "paused_frames")
-        return {**{k: getattr(self, k) for k in counters}, "events": [e.to_dict() for e in self.events]}
+        return {**{k: getattr(self, k) for k in self.COUNTERS}, "lr_scale": self.lr_scale,
+                "events": [e.to_dict() for e in self.events]}
 
 
 def _kit_error(msg: str) -> Exception:
@@ -165,9 +174,13 @@ class Engine:
         self.stats = EngineStats()
         self._step_ms: float | None = None  # running estimate of one inner step, for the frame budget
         self._predict_ms: float | None = None
+        self.clock = 0  # frames processed since the source weights (a resumed engine continues it): the schedule
+        self._pending: tuple[dict[str, Any], float, int] | None = None  # low-latency: the update the next frame judges
+        self.resume_note: str | None = None
+        self.backward_api = backward_function()[1]  # the private autograd call self-tested once, or the public one
 
     # -- state -------------------------------------------------------------------------------------------
-    def _make_optimizer(self) -> "Adam | None":
+    def _make_optimizer(self) -> Adam | None:
         if not self.params or self.method.inner_iter == 0:
             return None
         # the monitor scales the learning rate down each time it had to stop a harmful adaptation
@@ -191,18 +204,21 @@ class Engine:
             if n in tensors:  # a state file from before stream statistics keeps the current ones
                 self.bn_stats[n] = tensors[n].numpy().astype(np.float32).copy()
 
-    def reset(self, frame: int | None = None, why: str = "episodic reset") -> None:
-        """Restore the source weights and statistics bit-exactly and start a fresh optimiser."""
+    def reset(self, frame: int | None = None, why: str = "episodic reset", kind: str = "reset") -> Event | None:
+        """Back to the source: weights and statistics bit-exactly, a fresh optimiser (at the monitor's current
+        learning-rate scale), the BN schedule at t = 0, no loss history or snapshot. The one way the engine
+        returns to the source (episodic reset, the guard's last resort, the monitor's action, a refused state);
+        the monitor's pause and back-off are kept. With `frame`, the event it records."""
         self._load_weights(self._source)
         self.optimizer = self._make_optimizer()
         self.frames_adapted = 0
-        self.guard.reset()
-        self.monitor.reset()
-        if frame is not None:
-            self._event(frame, "reset", why)
+        self.guard.clear()
+        self.monitor.forget_window()
+        self._pending = None
+        return self._event(frame, kind, why) if frame is not None else None
 
     def _full_snapshot(self) -> dict[str, Any]:
-        """Weights, statistics, Adam's state and the schedule position: what a rollback restores."""
+        """Weights, statistics, Adam's state (moments and step) and the schedule position."""
         opt = copy.deepcopy(self.optimizer.state) if self.optimizer is not None else None
         return {"weights": self._snapshot(), "optimizer": opt, "frames_adapted": self.frames_adapted}
 
@@ -223,37 +239,16 @@ class Engine:
         return {"bundle": hashlib.sha256(files).hexdigest()[:16], "method": self.method.name, "variant": self.variant}
 
     def save_state(self, path: str) -> None:
-        tensors = self.weights_state()
-        meta = {**self.state_identity(), "frames": self.stats.frames}
-        if self.optimizer is not None:
-            opt_t, opt_meta = optimizer_tensors(self.optimizer)
-            tensors.update(opt_t)
-            meta["optimizer"] = opt_meta
-        save_state(path, tensors, meta)
+        """Weights, Adam state, and what a resumed engine needs to go on as if uninterrupted (statefile.py)."""
+        save_engine_state(self, path)
 
     def load_state(self, path: str) -> str | None:
-        """Resume from a state file; on a corrupt or mismatched file keep the source weights and say why.
-
-        Resuming restores the adapted weights and the optimiser's moments and step; the hyperparameters (lr,
-        betas, eps) stay the ones this run was configured with (`resume_note` says when the file had others).
-        A state saved by another method is refused: its moments belong to other parameters and losses."""
-        self.resume_note = None
+        """Resume from a state file; on a corrupt or mismatched file keep the source weights and say why
+        (statefile.load_engine_state: what is restored, what stays as configured)."""
         try:
-            tensors, meta = load_state(path)
-            if meta.get("method") != self.method.name:
-                raise StateError(f"{path}: state was saved by method '{meta.get('method')}', this run uses "
-                                 f"'{self.method.name}': a state resumes only the method that saved it")
-            check_identity(path, meta, self.state_identity())
-            self._load_weights(tensors)
-            if self.optimizer is not None and "optimizer" in meta:
-                load_optimizer_tensors(self.optimizer, tensors, meta["optimizer"])
-                saved = (meta["optimizer"].get("param_groups") or [{}])[0]
-                g = self.optimizer.param_groups[0]
-                changed = [f"{k} {g[k]!r} (the state had {saved[k]!r})" for k in ("lr", "betas", "eps")
-                           if k in saved and list(np.atleast_1d(saved[k])) != list(np.atleast_1d(g[k]))]
-                if changed:
-                    self.resume_note = "keeping the configured " + ", ".join(changed)
-        except (StateError, KeyError, RuntimeError, ValueError) as exc:
+            self.resume_note = load_engine_state(self, path)
+        except (StateError, KeyError, RuntimeError, ValueError, TypeError) as exc:
+            self.resume_note = None
             self.reset()
             msg = f"{exc}; using the source weights" if isinstance(exc, StateError) else \
                 f"{path}: state does not fit this bundle ({type(exc).__name__}: {exc}); using the source weights"
@@ -262,6 +257,192 @@ class Engine:
         return None
 
     # -- one frame ---------------------------------------------------------------------------------------
+    def process(self, rgb: np.ndarray, sparse: np.ndarray, index: int | None = None) -> FrameResult:
+        """rgb uint8 H×W×3, sparse float32 H×W metres, at the bundle's input size. `index` labels the frame's
+        events; the monitor's schedule runs on the engine's own clock (it continues across a resume)."""
+        with torch_threads(self.layer_threads):
+            return self._process(rgb, sparse, self.clock if index is None else index)
+
+    def _process(self, rgb: np.ndarray, sparse: np.ndarray, index: int) -> FrameResult:
+        t_frame, clock = time.perf_counter(), self.clock
+        timings, events = dict.fromkeys(STAGES, 0.0), []
+        probe = self.method.adapts and self.monitor.is_probe(clock)
+        # the held-out points leave the input, so the loss constants never see them either
+        sparse_in, held = self.monitor.split(np.asarray(sparse, np.float32)) if probe else (sparse, None)
+        frame = self._encode(rgb, sparse_in, timings)
+        skip = self._skip_reason(sparse_in, clock, index, events)
+        start = self._full_snapshot() if self.method.adapts else None
+        try:  # any exception inside the frame leaves the engine as the frame found it
+            steps, losses, depth, out = self._adapt_and_predict(frame, skip, index, t_frame, timings, events)
+            depth = self._checked(depth, frame, skip, steps, index, events)
+            monitor = None
+            if probe:
+                t = time.perf_counter()
+                monitor = self._probe(depth, frame, sparse, held, index, skip, events)
+                # what the frame delivers sees every sparse point: the held-out ones only had to stay out of the
+                # loss and of the scored pass (predicting from 80 % of the points made every probe frame worse:
+                # +2.8 % MAE on tum_fr1_rpy_late for every adapting method, whatever its lr)
+                depth = self._predict(self._encode(rgb, sparse, {}))[0][0, 0]
+                timings["monitor"] = _ms(t)
+        except BaseException:
+            if start is not None:
+                self._restore_snapshot(start)
+            raise
+        self.clock += 1
+        self.stats.frames += 1
+        self.stats.steps += steps
+        self.stats.frames_adapted += bool(steps)
+        self.stats.lr_scale = self.monitor.lr_scale
+        timings["total"] = _ms(t_frame)
+        return FrameResult(depth, losses, timings, steps, events, monitor)
+
+    def _encode(self, rgb: np.ndarray, sparse: np.ndarray, timings: dict[str, float]) -> Frame:
+        t = time.perf_counter()
+        enc = dict(zip(self._encode_outputs, self.encode.run(None, {"rgb": rgb_to_input(rgb),
+                                                                     "sparse": sparse_to_input(sparse)})))
+        # image_feature: a view of ORT's output buffer, no copy
+        frame = Frame(torch.from_numpy(enc["image_feature"]), {k: enc[k] for k in self._feature_names},
+                      {k: enc[k] for k in LOSS_CONSTANTS if k in enc})
+        timings["encode"] = _ms(t)
+        return frame
+
+    def _skip_reason(self, sparse_in: np.ndarray, clock: int, index: int, events: list[Event]) -> str | None:
+        """Why this frame is not adapted on (too few sparse points, the monitor paused adaptation), or None."""
+        if not self.method.adapts:
+            return "not adapting"
+        points, need = int(np.count_nonzero(sparse_in > 0)), self.guard.config.min_sparse_points
+        if points < need:
+            self.stats.sparse_skipped += 1
+            events.append(self._event(index, "sparse-skip", f"{points} sparse points < {need}: predicted, not "
+                                                            "adapted on"))
+            return "sparse-skip"
+        if self.monitor.paused(clock):
+            self.stats.paused_frames += 1
+            return "paused"
+        return None
+
+    def _adapt_and_predict(self, frame: Frame, skip: str | None, index: int, t_frame: float,
+                           timings: dict[str, float], events: list[Event]
+                           ) -> tuple[int, dict[str, float], np.ndarray, dict[str, np.ndarray] | None]:
+        """The inner steps, the undo and the delivered prediction: (steps kept, losses of the last step, depth
+        1×1×H×W, the outputs of the pass that predicted it)."""
+        n_steps = self._planned_steps(index, t_frame, events) if skip is None else 0
+        steps, losses, first_fit, depth, out = 0, {}, None, None, None
+        if n_steps:
+            start, steps, losses, first_out, last_out = self._steps(frame, n_steps, index, timings, events)
+            first_fit = self._fit(first_out["depth"], frame)
+            if self.mode == "low-latency" and steps:
+                # the last step's forward is the prediction (weights after steps 1..n-1, judged below); the
+                # last update itself is first seen, and judged, by the next frame's first step
+                self._pending = (start, first_fit, index)
+                depth, out = last_out["depth"], last_out
+        if depth is None:
+            depth, out = self._timed_predict(frame, timings)
+        why = self.guard.check_delivered(first_fit, self._fit(depth, frame)) if steps else None
+        if why:
+            self._restore_snapshot(start)  # weights, statistics and Adam state as the frame found them
+            self._pending = None
+            self.stats.frames_undone += 1
+            events.append(self._event(index, "frame-undone", f"{why}; its {steps} steps undone"))
+            steps = 0
+            depth, out = self._timed_predict(frame, timings)
+        elif steps and (why := self.guard.check_loss(losses.get("loss", float("nan")))):
+            events.append(self._recover(index, "divergence", why))
+            steps = 0
+            depth, out = self._timed_predict(frame, timings)
+        if skip is None:
+            self._carry_bn_statistics(out)
+            self.frames_adapted += 1
+        return steps, losses, depth, out
+
+    def _steps(self, frame: Frame, n_steps: int, index: int, timings: dict[str, float], events: list[Event]
+               ) -> tuple[dict[str, Any], int, dict[str, float], dict[str, np.ndarray], dict[str, np.ndarray]]:
+        """`n_steps` inner steps: (the state they started from, steps applied, losses of the last step, the first
+        and the last step's outputs)."""
+        constants = self._feeds("adapt", {**frame.feats, **frame.constants, **self.weights})
+        steps, losses, first, start = 0, {}, None, None
+        for k in range(n_steps):
+            a, out = self._forward(frame, constants, timings)
+            if k == 0:
+                if self._judge_pending(out, frame, index, events):  # the previous frame's update was undone
+                    a, out = self._forward(frame, constants, timings)
+                first, start = out, self._full_snapshot()
+            t = time.perf_counter()
+            steps += self._apply_gradients(a, out, index, events)
+            timings["backward_optimizer"] += _ms(t)
+            losses = {name: float(out[name]) for name in self._loss_terms}
+            self._step_ms = _ema(self._step_ms, (timings["proxy_target"] + timings["adapt_step"] +
+                                                 timings["backward_optimizer"]) / (k + 1))
+        return start, steps, losses, first, out
+
+    def _forward(self, frame: Frame, constants: dict[str, np.ndarray], timings: dict[str, float]
+                 ) -> tuple[torch.Tensor, dict[str, np.ndarray]]:
+        """One step's forward: the proxy target, the layer (torch), adapt_step (loss, gradients, depth)."""
+        t = time.perf_counter()
+        p_t = self._proxy_target(frame.feats)  # every step: the layer (and BN affine) changed since the last one
+        timings["proxy_target"] += _ms(t)
+        t = time.perf_counter()
+        a = self.layer(frame.image_feature)
+        out = self.adapt.run(None, {"adapted_feature": a.detach().numpy(), **constants, "p_t": p_t,
+                                    **self._bn_feeds("adapt")})
+        timings["adapt_step"] += _ms(t)
+        return a, dict(zip(self._adapt_outputs, out))
+
+    def _judge_pending(self, out: dict[str, np.ndarray], frame: Frame, index: int, events: list[Event]) -> bool:
+        """Low-latency mode: the previous frame's last update is first seen here (this frame's first forward);
+        undo that frame when it fits worse than the weights that frame started from. True when undone."""
+        pending, self._pending = self._pending, None
+        if pending is None:
+            return False
+        snap, fit_before, at = pending
+        why = self.guard.check_delivered(fit_before, self._fit(out["depth"], frame))
+        if not why:
+            return False
+        self._restore_snapshot(snap)
+        self.stats.frames_undone += 1
+        self.stats.frames_adapted -= 1
+        events.append(self._event(index, "frame-undone", f"frame {at}'s update, seen by frame {index}: {why}"))
+        return True
+
+    def _checked(self, depth: np.ndarray, frame: Frame, skip: str | None, steps: int, index: int,
+                 events: list[Event]) -> np.ndarray:
+        """The collapse check on what the frame delivers (H×W), and the last-good snapshot when due."""
+        depth = depth[0, 0]
+        if skip in (None, "paused"):  # a frame without points predicts the prior: not the weights' fault
+            why = self.guard.check_prediction(depth, self.profile["min_depth"], self.profile["max_depth"])
+            if why:
+                events.append(self._recover(index, "collapse", why))
+                return self._predict(frame)[0][0, 0]
+            if skip is None and steps and self.guard.snapshot_due():
+                self.guard.keep(self._full_snapshot())
+                self.stats.snapshots += 1
+        return depth
+
+    def _probe(self, depth: np.ndarray, frame: Frame, sparse: np.ndarray, held: np.ndarray, index: int,
+               skip: str | None, events: list[Event]) -> dict[str, float]:
+        """Score adapted and source predictions on the held-out points (monitor.py decides); reset to the
+        source and pause when the monitor acts."""
+        source_depth = self._predict(frame, source=True)[0][0, 0]
+        h = held.reshape(depth.shape)
+        ea, es = self.monitor.score(depth, source_depth, sparse, h)
+        figures = {"heldout_err_adapted_mm": float(ea.mean()) if ea.size else float("nan"),
+                   "heldout_err_source_mm": float(es.mean()) if es.size else float("nan"),
+                   "heldout_points": float(h.sum())}
+        self.stats.monitor_probes += 1
+        if skip is not None:  # while paused the weights are the source's: nothing to learn from the comparison
+            return figures
+        decision = self.monitor.record(ea, es, self.clock)
+        figures.update(heldout_p=decision["heldout_p"], heldout_worse_share=decision["heldout_worse_share"],
+                       monitor_action=float(decision["act"] is not None))
+        if decision["act"]:
+            self.stats.monitor_actions += 1
+            self.stats.restores += 1
+            events.append(self.reset(index, f"{decision['act']}; source weights restored", "monitor-reset"))
+        elif self.optimizer is not None:  # a run of good windows may have stepped the back-off back
+            self.optimizer.param_groups[0]["lr"] = self.method.lr * self.monitor.lr_scale
+        return figures
+
+    # -- helpers -----------------------------------------------------------------------------------------
     def _bn_feeds(self, graph: str, source: bool = False) -> dict[str, np.ndarray]:
         """The BN inputs `graph` takes: affine, running statistics and α_t (source: the source values, α = 0)."""
         names = self._inputs[graph]
@@ -274,113 +455,6 @@ class Engine:
             feeds[BN_ALPHA] = np.asarray(self.method.bn_alpha(self.frames_adapted), np.float32)
         return feeds
 
-    def process(self, rgb: np.ndarray, sparse: np.ndarray, index: int | None = None) -> FrameResult:
-        """rgb uint8 H×W×3, sparse float32 H×W metres, at the bundle's input size."""
-        with _torch_threads(self.layer_threads):
-            return self._process(rgb, sparse, index)
-
-    def _process(self, rgb: np.ndarray, sparse: np.ndarray, index: int | None) -> FrameResult:
-        t_frame = time.perf_counter()
-        index = self.stats.frames if index is None else index
-        timings = dict.fromkeys(STAGES, 0.0)
-        events: list[Event] = []
-        adapts = self.method.adapts
-        probe = adapts and self.monitor.is_probe(index)
-        held = None
-        if probe:  # the held-out points leave the input, so the loss constants never see them either
-            sparse_in, held = self.monitor.split(np.asarray(sparse, np.float32))
-        else:
-            sparse_in = sparse
-
-        t = time.perf_counter()
-        enc = dict(zip(self._encode_outputs, self.encode.run(None, {"rgb": rgb_to_input(rgb),
-                                                                     "sparse": sparse_to_input(sparse_in)})))
-        feats = {k: enc[k] for k in self._feature_names}
-        image_feature = torch.from_numpy(enc["image_feature"])  # a view: ORT's output buffer, no copy
-        timings["encode"] = _ms(t)
-
-        # frames not adapted on: too few sparse points, or the monitor paused adaptation
-        skip = None
-        if adapts and int(np.count_nonzero(sparse_in > 0)) < self.guard.config.min_sparse_points:
-            skip = "sparse-skip"
-            self.stats.sparse_skipped += 1
-            events.append(self._event(index, "sparse-skip", f"{int(np.count_nonzero(sparse_in > 0))} sparse points "
-                                      f"< {self.guard.config.min_sparse_points}: predicted, not adapted on"))
-        elif adapts and self.monitor.paused(index):
-            skip = "paused"
-            self.stats.paused_frames += 1
-
-        steps, losses, depth, last_out = 0, {}, None, None
-        n_steps = self._planned_steps(index, t_frame, events) if skip is None else 0
-        if n_steps:
-            constants = self._feeds("adapt", {**feats, **{k: enc[k] for k in LOSS_CONSTANTS}, **self.weights})
-            start = self._full_snapshot() if self.guard.config.enabled else None  # undone if the loss runs away
-            first_loss = None
-            for k in range(n_steps):
-                t = time.perf_counter()
-                p_t = self._proxy_target(feats)  # every step: the layer (and BN affine) changed since the last one
-                timings["proxy_target"] += _ms(t)
-                t = time.perf_counter()
-                a = self.layer(image_feature)
-                out = self.adapt.run(None, {"adapted_feature": a.detach().numpy(), **constants, "p_t": p_t,
-                                            **self._bn_feeds("adapt")})
-                out = dict(zip(self._adapt_outputs, out))
-                timings["adapt_step"] += _ms(t)
-                t = time.perf_counter()
-                ok = self._apply_gradients(a, out, index, events)
-                timings["backward_optimizer"] += _ms(t)
-                losses = {name: float(out[name]) for name in self._loss_terms}
-                first_loss = losses["loss"] if first_loss is None else first_loss
-                if ok:
-                    steps += 1
-                    depth, last_out = out["depth"], out
-                self._step_ms = _ema(self._step_ms, (timings["proxy_target"] + timings["adapt_step"] +
-                                                     timings["backward_optimizer"]) / (k + 1))
-            why = self.guard.check_frame(first_loss, losses.get("loss"))
-            if why and start is not None:
-                self._restore_snapshot(start)  # weights, statistics and Adam state as the frame found them
-                self.stats.frames_undone += 1
-                events.append(self._event(index, "frame-undone", f"{why}; its {steps} steps undone"))
-                steps, depth = 0, None
-            elif why := self.guard.check_loss(losses.get("loss", float("nan"))):
-                events.append(self._recover(index, "divergence", why))
-                depth = None
-
-        if self.mode == "adapt-then-predict" or depth is None or steps == 0:
-            t = time.perf_counter()
-            depth, last_out = self._predict(image_feature, feats)
-            timings["predict"] = _ms(t)
-            self._predict_ms = _ema(self._predict_ms, timings["predict"])
-        if adapts and skip is None:
-            self._carry_bn_statistics(last_out)
-            self.frames_adapted += 1
-        depth = depth[0, 0]
-        if adapts and skip != "sparse-skip":  # a frame without points predicts the prior: not the weights' fault
-            why = self.guard.check_prediction(depth, self.profile["min_depth"], self.profile["max_depth"])
-            if why:
-                events.append(self._recover(index, "collapse", why))
-                depth = self._predict(image_feature, feats)[0][0, 0]
-            elif skip is None and steps and self.guard.snapshot_due():
-                self.guard.keep(self._full_snapshot())
-                self.stats.snapshots += 1
-        monitor = None
-        if probe:
-            t = time.perf_counter()
-            monitor = self._probe(depth, image_feature, feats, sparse, held, index, skip, events)
-            # what the frame delivers sees every sparse point: the held-out ones only had to stay out of the loss
-            # and of the scored pass (predicting from 80 % of the points made every probe frame worse: +2.8 % MAE
-            # on tum_fr1_rpy_late for every adapting method, whatever its lr)
-            enc = dict(zip(self._encode_outputs, self.encode.run(None, {"rgb": rgb_to_input(rgb),
-                                                                         "sparse": sparse_to_input(sparse)})))
-            feats = {k: enc[k] for k in self._feature_names}
-            depth = self._predict(torch.from_numpy(enc["image_feature"]), feats)[0][0, 0]
-            timings["monitor"] = _ms(t)
-        self.stats.frames += 1
-        self.stats.steps += steps
-        timings["total"] = _ms(t_frame)
-        return FrameResult(depth, losses, timings, steps, events, monitor)
-
-    # -- helpers -----------------------------------------------------------------------------------------
     def _proxy_target(self, feats: dict[str, np.ndarray]) -> np.ndarray:
         if self.proxy is None:
             return self._no_proxy_target  # ignored by the graph when w_proxy = 0
@@ -394,15 +468,25 @@ class Engine:
         names = self._inputs[graph]
         return {k: v for k, v in tensors.items() if k in names}
 
-    def _predict(self, image_feature: torch.Tensor, feats: dict[str, np.ndarray], source: bool = False
-                 ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    def _predict(self, frame: Frame, source: bool = False) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         layer = self.source_layer if source else self.layer
         with torch.no_grad():
-            a = layer(image_feature).numpy()
-        out = self.predict.run(None, {"adapted_feature": a, **self._feeds("predict", feats),
+            a = layer(frame.image_feature).numpy()
+        out = self.predict.run(None, {"adapted_feature": a, **self._feeds("predict", frame.feats),
                                       **self._bn_feeds("predict", source)})
         out = dict(zip(self._predict_outputs, out))
         return out["depth"], out
+
+    def _timed_predict(self, frame: Frame, timings: dict[str, float]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        t = time.perf_counter()
+        out = self._predict(frame)
+        timings["predict"] += _ms(t)
+        self._predict_ms = _ema(self._predict_ms, timings["predict"])
+        return out
+
+    def _fit(self, depth: np.ndarray, frame: Frame) -> float:
+        c = frame.constants
+        return fit_loss(depth, c["z"], c["z_valid"], c["edge_wx"], c["edge_wy"], self.method.w_z, self.method.w_sm)
 
     def _carry_bn_statistics(self, out: dict[str, np.ndarray] | None) -> None:
         """DUA: the running statistics become the mixture this frame's prediction normalised with."""
@@ -413,29 +497,6 @@ class Engine:
             path, stat = n[len(BN_PREFIX):].rsplit(".", 1)
             frame = out[f"{BN_BATCH_PREFIX}{path}.{'mean' if stat == 'running_mean' else 'var'}"]
             self.bn_stats[n] = ((1 - alpha) * v + alpha * frame).astype(np.float32)
-
-    def _probe(self, depth: np.ndarray, image_feature: torch.Tensor, feats: dict[str, np.ndarray],
-               sparse: np.ndarray, held: np.ndarray, index: int, skip: str | None,
-               events: list[Event]) -> dict[str, float]:
-        """Score adapted and source predictions on the held-out points; reset and pause when adapted is worse."""
-        source_depth = self._predict(image_feature, feats, source=True)[0][0, 0]
-        h = held.reshape(depth.shape)
-        figures = {"heldout_err_adapted_mm": self.monitor.error_mm(depth, sparse, h),
-                   "heldout_err_source_mm": self.monitor.error_mm(source_depth, sparse, h),
-                   "heldout_points": float(h.sum())}
-        self.stats.monitor_probes += 1
-        if skip is None:  # while paused the weights are the source's: nothing to learn from the comparison
-            why = self.monitor.record(figures["heldout_err_adapted_mm"], figures["heldout_err_source_mm"],
-                                      int(h.sum()), index)
-            if why:
-                self.stats.monitor_actions += 1
-                self.stats.restores += 1
-                self._load_weights(self._source)
-                self.optimizer = self._make_optimizer()
-                self.frames_adapted = 0
-                self.guard.reset()
-                events.append(self._event(index, "monitor-reset", f"{why}; source weights restored"))
-        return figures
 
     def _planned_steps(self, index: int, t_frame: float, events: list[Event]) -> int:
         n = self.method.inner_iter if self.optimizer is not None else 0
@@ -462,7 +523,7 @@ class Engine:
             return False
         self.optimizer.zero_grad(set_to_none=True)
         if any(p.requires_grad for p in self.layer.parameters()):
-            _backward(a, torch.from_numpy(out["grad_adapted_feature"]))
+            backward(a, torch.from_numpy(out["grad_adapted_feature"]))
         for n, p in self.bn.items():
             if p.requires_grad:
                 p.grad = torch.from_numpy(out[f"grad_{n}"]).reshape(p.shape)
@@ -477,96 +538,7 @@ class Engine:
             self._restore_snapshot(snap)
             self.stats.rollbacks += 1
             return self._event(index, kind, f"{why}; rolled back to the last good snapshot")
-        self.reset()
-        return self._event(index, kind, f"{why}; source weights restored")
-
-
-class Adam:
-    """torch.optim.Adam (no weight decay, amsgrad, maximize) as torch runs it on CPU: `_single_tensor_adam`'s ops
-    in its order, so the weights match it bit for bit; `state_dict()` / `load_state_dict()` use torch's layout
-    (statefile.py stores either). Without torch.optim: building one of its optimisers imports torch._dynamo."""
-
-    def __init__(self, params: list[torch.Tensor], lr: float, betas: tuple[float, float] = (0.9, 0.999),
-                 eps: float = 1e-8):
-        self.params = list(params)
-        self.param_groups = [{"lr": lr, "betas": tuple(betas), "eps": eps, "weight_decay": 0, "amsgrad": False,
-                              "maximize": False, "foreach": None, "capturable": False, "differentiable": False,
-                              "fused": None, "decoupled_weight_decay": False, "params": self.params}]
-        self.state: dict[int, dict[str, torch.Tensor]] = {}  # by parameter index
-
-    def zero_grad(self, set_to_none: bool = True) -> None:
-        for p in self.params:
-            p.grad = None
-
-    @torch.no_grad()
-    def step(self) -> None:
-        g = self.param_groups[0]
-        lr, (beta1, beta2), eps = g["lr"], g["betas"], g["eps"]
-        for i, p in enumerate(self.params):
-            if p.grad is None:
-                continue
-            st = self.state.get(i)
-            if st is None:
-                st = self.state[i] = {"step": torch.tensor(0.0), "exp_avg": torch.zeros_like(p),
-                                      "exp_avg_sq": torch.zeros_like(p)}
-            grad, exp_avg, exp_avg_sq = p.grad, st["exp_avg"], st["exp_avg_sq"]
-            st["step"] += 1
-            exp_avg.lerp_(grad, 1 - beta1)
-            exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
-            step = st["step"].item()
-            bias_correction1 = 1 - beta1 ** step
-            bias_correction2_sqrt = (1 - beta2 ** step) ** 0.5
-            denom = (exp_avg_sq.sqrt() / bias_correction2_sqrt).add_(eps)
-            p.addcdiv_(exp_avg, denom, value=-(lr / bias_correction1))
-
-    def state_dict(self) -> dict[str, Any]:
-        group = {k: v for k, v in self.param_groups[0].items() if k != "params"}
-        return {"state": {i: dict(st) for i, st in self.state.items()},
-                "param_groups": [{**group, "params": list(range(len(self.params)))}]}
-
-    def load_state_dict(self, sd: dict[str, Any]) -> None:
-        groups = sd["param_groups"]
-        if len(groups) != 1 or len(groups[0]["params"]) != len(self.params):
-            raise ValueError(f"optimizer state has {sum(len(x['params']) for x in groups)} parameters in "
-                             f"{len(groups)} groups, expected {len(self.params)} in 1")
-        ids = list(groups[0]["params"])
-        state = {}
-        for pid, st in sd["state"].items():
-            i = ids.index(int(pid))
-            p = self.params[i]
-            state[i] = {k: (v.clone() if k == "step" else v.to(p.dtype).clone().reshape(p.shape))
-                        for k, v in st.items()}
-        # only the moments and the step: lr, betas and eps stay as configured (a resumed run must not silently
-        # take the hyperparameters of the run that saved the state)
-        self.state = state
-
-
-def _backward(a: torch.Tensor, grad: torch.Tensor) -> None:
-    """`a.backward(grad)` without torch.autograd.backward's argument checks, which import
-    torch.fx.experimental.symbolic_shapes (sympy, mpmath: 31 MB resident, measured) on first use; the C++ engine
-    call is the one torch.autograd.backward makes after them."""
-    if grad.shape != a.shape or grad.dtype != a.dtype:
-        raise ValueError(f"gradient {tuple(grad.shape)} {grad.dtype} does not fit the layer output "
-                         f"{tuple(a.shape)} {a.dtype}")
-    try:
-        from torch.autograd.graph import _engine_run_backward
-    except ImportError:  # another torch version: the public call (same result)
-        a.backward(grad)
-        return
-    _engine_run_backward((a,), (grad,), False, False, (), allow_unreachable=True, accumulate_grad=True)
-
-
-@contextlib.contextmanager
-def _torch_threads(n: int | None) -> Iterator[None]:
-    prev = torch.get_num_threads()
-    if n is None or n == prev:
-        yield
-        return
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(prev)
+        return self.reset(index, f"{why}; source weights restored", kind)
 
 
 def _ms(t0: float) -> float:

@@ -1,6 +1,6 @@
 """Keeping adaptation safe online: drop non-finite steps, skip frames with (almost) no sparse points, undo a frame's
-steps when its loss rose within the frame (a learning rate that ruins the weights in one step: no history needed,
-so it works from the first frame), and when the loss runs far above its recent level or the prediction collapses,
+steps when the weights it delivers fit the frame worse than the weights it started from (a learning rate that ruins
+the weights in one step: no history needed, so it works from the first frame and at one inner step), and when the loss runs far above its recent level or the prediction collapses,
 roll back to the last good snapshot (taken while the loss was stable), resetting to the source weights only when
 that fails too."""
 from __future__ import annotations
@@ -17,7 +17,7 @@ class GuardConfig:
     window: int = 30  # frames of loss history
     warmup: int = 5  # frames before the loss test may fire
     loss_factor: float = 4.0  # fire when the frame's loss exceeds factor × the recent median
-    frame_loss_factor: float = 2.0  # undo a frame's steps when its last step's loss exceeds this × its first step's
+    frame_loss_factor: float = 2.0  # undo a frame's steps when the updated weights fit this × worse than its start
     collapse_std_m: float = 1e-3  # fire when the predicted depth is (almost) constant
     collapse_bound_frac: float = 0.95  # ... or when this share of pixels sits on the output bounds
     enabled: bool = True
@@ -49,7 +49,8 @@ class DivergenceGuard:
         self.last_good: Any = None  # an opaque snapshot the engine takes and restores
         self.last_good_tried = False  # rolled back to it once already, and failed again before a newer one
 
-    def reset(self) -> None:
+    def clear(self) -> None:
+        """Forget the loss history and the last good snapshot (after a reset to the source)."""
         self.history.clear()
         self.stable_run = 0
         self.last_good, self.last_good_tried = None, False
@@ -69,16 +70,18 @@ class DivergenceGuard:
         self.history.append(loss)
         return None
 
-    def check_frame(self, first: float | None, last: float | None) -> str | None:
-        """Why the frame's steps must be undone (its loss, measured before each step, rose within the frame), or
-        None. The first step's loss is that of the weights the frame started from."""
+    def check_delivered(self, before: float | None, after: float | None) -> str | None:
+        """Why the frame's steps must be undone, or None: the fit of what the updated weights predict (`after`,
+        fit_loss of the delivered depth) exceeds `frame_loss_factor` × the fit of the weights the frame started
+        from (`before`), or is non-finite. Judged on the delivered prediction, so it works at one inner step."""
         c = self.config
-        if not c.enabled or first is None or last is None or not np.isfinite(first):
+        if not c.enabled or before is None or after is None or not np.isfinite(before):
             return None
-        if not np.isfinite(last):  # that step was dropped, but the ones before it had already run away
-            return f"loss became non-finite within the frame (its first step's {first:.4g})"
-        if first > 0 and last > c.frame_loss_factor * first:
-            return f"loss rose within the frame: {last:.4g} > {c.frame_loss_factor:g} × its first step's {first:.4g}"
+        if not np.isfinite(after):
+            return f"the updated weights predict non-finite depth (the frame's start fitted at {before:.4g})"
+        if before > 0 and after > c.frame_loss_factor * before:
+            return (f"the updated weights fit worse: {after:.4g} > {c.frame_loss_factor:g} × the frame's start "
+                    f"{before:.4g}")
         return None
 
     def snapshot_due(self) -> bool:
@@ -113,3 +116,14 @@ class DivergenceGuard:
         if at_bounds > c.collapse_bound_frac:
             return f"prediction collapsed onto the output bounds ({at_bounds:.0%} of pixels)"
         return None
+
+
+def fit_loss(depth: np.ndarray, z: np.ndarray, z_valid: np.ndarray, edge_wx: np.ndarray, edge_wy: np.ndarray,
+             w_z: float, w_sm: float) -> float:
+    """w_z·ℓz + w_sm·ℓsm of a prediction (export/losses.py's definitions in numpy, from the frame's loss
+    constants): what the undo compares, computed from passes the frame runs anyway."""
+    d = np.asarray(depth, np.float64)
+    v = np.asarray(z_valid, np.float64)
+    lz = float((v * np.abs(d - z)).sum() / max(float(v.sum()), 1.0))
+    lsm = float((edge_wx * np.abs(np.diff(d, axis=-1))).mean() + (edge_wy * np.abs(np.diff(d, axis=-2))).mean())
+    return float(w_z) * lz + float(w_sm) * lsm

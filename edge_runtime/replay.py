@@ -39,7 +39,8 @@ class ReplayResult:
 
 
 # what the engine's accuracy monitor reports on probe frames (FrameResult.monitor), written beside the true error
-MONITOR_KEYS = ("heldout_err_adapted_mm", "heldout_err_source_mm", "heldout_points")
+MONITOR_KEYS = ("heldout_err_adapted_mm", "heldout_err_source_mm", "heldout_points", "heldout_p", "heldout_worse_share",
+                "monitor_action")
 
 
 def replay(uri: str, methods: list[MethodSpec], factory: BackendFactory, *, trials: int, height: int, width: int,

@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from proxytta_edge.adapters.atomic import atomic_path, fsync_dir
@@ -93,3 +94,105 @@ def move_aside(path: str | Path) -> Path:
     os.replace(path, target)
     fsync_dir(path.parent)
     return target
+
+
+# -- an engine's state: everything a resumed engine needs to go on as if uninterrupted ----------------------
+ENGINE_FORMAT = 1  # meta["engine"]["format"]; a state file without "engine" is from before (weights + Adam only)
+
+
+def _snapshot_tensors(prefix: str, snap: dict[str, Any]) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """A guard snapshot ({weights, optimizer state, frames_adapted}) as flat tensors + metadata."""
+    tensors = {f"{prefix}w.{k}": v for k, v in snap["weights"].items()}
+    for i, st in (snap["optimizer"] or {}).items():
+        tensors.update({f"{prefix}opt.{i}.{k}": v for k, v in st.items()})
+    return tensors, {"frames_adapted": snap["frames_adapted"], "optimizer": snap["optimizer"] is not None}
+
+
+def _snapshot_from(prefix: str, tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> dict[str, Any]:
+    weights = {k[len(prefix) + 2:]: v for k, v in tensors.items() if k.startswith(prefix + "w.")}
+    opt: dict[int, dict[str, torch.Tensor]] = {}
+    for k, v in tensors.items():
+        if k.startswith(prefix + "opt."):
+            i, key = k[len(prefix) + 4:].split(".", 1)
+            opt.setdefault(int(i), {})[key] = v.clone()
+    return {"weights": weights, "optimizer": opt if meta["optimizer"] else None,
+            "frames_adapted": int(meta["frames_adapted"])}
+
+
+def save_engine_state(engine: Any, path: str | Path) -> None:
+    """Weights and statistics, Adam's moments and step, and the engine's clock, BN schedule position, monitor
+    (pause, back-off, pooled probes, sampler), guard (loss history, last good snapshot), low-latency pending
+    update, budget estimates and counters."""
+    tensors = engine.weights_state()
+    guard, stats = engine.guard, engine.stats
+    state: dict[str, Any] = {
+        "format": ENGINE_FORMAT, "clock": engine.clock, "frames_adapted": engine.frames_adapted,
+        "lr": engine.method.lr, "monitor": engine.monitor.state(),
+        "guard": {"history": list(guard.history), "stable_run": guard.stable_run, "last_good_tried": guard.last_good_tried},
+        "budget": {"step_ms": engine._step_ms, "predict_ms": engine._predict_ms},
+        "stats": {k: getattr(stats, k) for k in stats.COUNTERS},
+    }
+    for name, snap in (("last_good", guard.last_good), ("pending", engine._pending and engine._pending[0])):
+        if snap is not None:
+            t, m = _snapshot_tensors(f"{name}.", snap)
+            tensors.update(t)
+            state[name] = m
+    if engine._pending is not None:
+        state["pending"].update(fit=engine._pending[1], frame=engine._pending[2])
+    meta: dict[str, Any] = {**engine.state_identity(), "frames": stats.frames, "engine": state}
+    if engine.optimizer is not None:
+        opt_t, opt_meta = optimizer_tensors(engine.optimizer)
+        tensors.update(opt_t)
+        meta["optimizer"] = opt_meta
+    save_state(path, tensors, meta)
+
+
+def load_engine_state(engine: Any, path: str | Path) -> str | None:
+    """Restore `engine` from a state file (StateError when it is not this bundle's, method's and variant's);
+    returns a note for the user or None. The hyperparameters (lr, betas, eps) stay the ones this run was
+    configured with; a file from before the engine's state was stored restores weights and Adam only."""
+    tensors, meta = load_state(path)
+    if meta.get("method") != engine.method.name:
+        raise StateError(f"{path}: state was saved by method '{meta.get('method')}', this run uses "
+                         f"'{engine.method.name}': a state resumes only the method that saved it")
+    check_identity(path, meta, engine.state_identity())
+    st = meta.get("engine")
+    if st is not None and st.get("format") != ENGINE_FORMAT:
+        raise StateError(f"{path}: engine state format {st.get('format')!r}, this kit reads {ENGINE_FORMAT} "
+                         "(saved by a newer kit: resume with that version or delete the file)")
+    weights = {k: v for k, v in tensors.items() if not k.startswith(("opt.", "last_good.", "pending."))}
+    engine._load_weights(weights)
+    notes = []
+    if engine.optimizer is not None and "optimizer" in meta:
+        load_optimizer_tensors(engine.optimizer, tensors, meta["optimizer"])
+        saved = (meta["optimizer"].get("param_groups") or [{}])[0]
+        if st is not None:
+            saved = {**saved, "lr": st["lr"]}  # the file's lr carries its back-off; compare the method's
+        g = {**engine.optimizer.param_groups[0], "lr": engine.method.lr}
+        changed = [f"{k} {g[k]!r} (the state had {saved[k]!r})" for k in ("lr", "betas", "eps")
+                   if k in saved and list(np.atleast_1d(saved[k])) != list(np.atleast_1d(g[k]))]
+        if changed:
+            notes.append("keeping the configured " + ", ".join(changed))
+    if st is None:
+        notes.append("a state file without the engine's schedule: monitor, BN schedule and counters start afresh")
+        return "; ".join(notes) or None
+    engine.clock, engine.frames_adapted = int(st["clock"]), int(st["frames_adapted"])
+    engine.monitor.load(st["monitor"])
+    if engine.optimizer is not None:
+        engine.optimizer.param_groups[0]["lr"] = engine.method.lr * engine.monitor.lr_scale
+    g = engine.guard
+    g.history.clear()
+    g.history.extend(float(x) for x in st["guard"]["history"])
+    g.stable_run, g.last_good = int(st["guard"]["stable_run"]), None
+    if "last_good" in st:
+        g.last_good = _snapshot_from("last_good.", tensors, st["last_good"])
+    g.last_good_tried = bool(st["guard"]["last_good_tried"])
+    engine._pending = None
+    if "pending" in st:
+        engine._pending = (_snapshot_from("pending.", tensors, st["pending"]), float(st["pending"]["fit"]),
+                           int(st["pending"]["frame"]))
+    engine._step_ms, engine._predict_ms = st["budget"]["step_ms"], st["budget"]["predict_ms"]
+    for k, v in st["stats"].items():
+        if hasattr(engine.stats, k):
+            setattr(engine.stats, k, int(v))
+    return "; ".join(notes) or None

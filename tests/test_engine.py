@@ -232,32 +232,141 @@ def test_guard_rolls_back_to_the_last_good_snapshot_then_to_source(bundle, frame
     assert all(torch.equal(eng._source[k], v) for k, v in eng.weights_state().items())
 
 
+def _mae(depth, gt):
+    valid = gt > 0
+    return float(np.abs(depth[valid] - gt[valid]).mean())
+
+
 @pytest.mark.parametrize("name", ["lz", "bn-adapt-loss"])
-def test_a_frame_whose_loss_rises_within_it_is_undone(bundle, frames, name):
-    """A learning rate that ruins the weights within one frame (here 1e3): the loss measured before the last step
-    exceeds frame_loss_factor × the first step's, so the frame's steps are undone (weights, statistics and Adam
-    state bit-exactly as the frame found them) and the frame is predicted with them; from the first frame on,
-    without any history. With the guard off the same setting delivers a far worse prediction."""
-    spec = methods_from_manifest(bundle.presets)[name].with_overrides(lr=1e3)
+def test_a_frame_whose_update_fits_worse_is_undone(bundle, frames, name):
+    """A learning rate that ruins the weights within one frame (here 1e3) after a frame that adapted normally:
+    the weights the frame delivers fit it far worse than those it started from, so its steps are undone (weights,
+    statistics and Adam's moments and step count bit-exactly as the frame found them) and it is predicted with
+    them. With the guard off the same setting delivers a far worse prediction."""
     off = MonitorConfig(every=0)
-    eng = Engine(bundle, spec, monitor=off)
-    plain = Engine(bundle, methods_from_manifest(bundle.presets)["none"], monitor=off)
-    unguarded = Engine(bundle, spec, guard=GuardConfig(enabled=False), monitor=off)
-    before = {k: v.clone() for k, v in eng.weights_state().items()}
-    f = frames[0]
-    r = eng.process(f.rgb, f.sparse, 0)
+    eng = Engine(bundle, spec(bundle, name, lr=1e-3), monitor=off)
+    unguarded = Engine(bundle, spec(bundle, name, lr=1e-3), guard=GuardConfig(enabled=False), monitor=off)
+    for e in (eng, unguarded):
+        assert e.process(frames[0].rgb, frames[0].sparse, 0).steps == 3  # Adam now has moments and a step count
+        e.optimizer.param_groups[0]["lr"] = 1e3
+    before, adam = {k: v.clone() for k, v in eng.weights_state().items()}, _adam_state(eng)
+    assert adam and all(int(st["step"]) == 3 for st in adam.values())
+    f = frames[1]
+    r = eng.process(f.rgb, f.sparse, 1)
     kinds = [e.kind for e in r.events]  # a step that went non-finite is dropped first ("nan-step")
     assert kinds[-1] == "frame-undone" and set(kinds) <= {"nan-step", "frame-undone"}
-    assert r.steps == 0 and eng.stats.frames_undone == 1
+    assert r.steps == 0 and eng.stats.frames_undone == 1 and eng.stats.frames_adapted == 1
     assert all(torch.equal(before[k], v) for k, v in eng.weights_state().items())
-    assert all(float(t.abs().sum()) == 0 for st in eng.optimizer.state.values() for t in st.values()
-               if torch.is_tensor(t) and t.dim() > 0)
-    # the source prediction (bn-adapt-loss runs the full variant's graphs: equal up to float rounding)
-    np.testing.assert_allclose(r.depth, plain.process(f.rgb, f.sparse, 0).depth, rtol=1e-5)
-    bad = unguarded.process(f.rgb, f.sparse, 0)
-    valid = f.gt > 0
-    err = lambda d: float(np.abs(d[valid] - f.gt[valid]).mean())  # noqa: E731
-    assert not np.isfinite(err(bad.depth)) or err(bad.depth) > 1.5 * err(r.depth)  # NaN: the worst of all
+    assert _same_adam(adam, _adam_state(eng))
+    bad = unguarded.process(f.rgb, f.sparse, 1).depth
+    assert not np.isfinite(_mae(bad, f.gt)) or _mae(bad, f.gt) > 1.5 * _mae(r.depth, f.gt)  # NaN: the worst
+
+
+def _ruinous_stream(bundle, frames, engine, before_frame=lambda e: None):
+    """MAE per frame of `engine` (lz at lr 1e3) and of `none` over the tiny stream."""
+    plain = Engine(bundle, spec(bundle, "none"), monitor=MonitorConfig(every=0))
+    ours, ref = [], []
+    for k, f in enumerate(frames):
+        before_frame(engine)
+        ours.append(_mae(engine.process(f.rgb, f.sparse, k).depth, f.gt))
+        ref.append(_mae(plain.process(f.rgb, f.sparse, k).depth, f.gt))
+    return np.array(ours), np.array(ref)
+
+
+def test_the_undo_works_at_one_inner_step(bundle, frames):
+    """One inner step: no second loss within the frame; the delivered prediction is what is judged."""
+    eng = Engine(bundle, spec(bundle, "lz", lr=1e3, inner_iter=1), monitor=MonitorConfig(every=0))
+    ours, ref = _ruinous_stream(bundle, frames, eng)
+    assert eng.stats.frames_undone == len(frames) and eng.stats.frames_adapted == 0
+    np.testing.assert_allclose(ours, ref, rtol=1e-4)
+    unguarded = Engine(bundle, spec(bundle, "lz", lr=1e3, inner_iter=1), guard=GuardConfig(enabled=False),
+                       monitor=MonitorConfig(every=0))
+    bad, _ = _ruinous_stream(bundle, frames, unguarded)
+    assert not np.isfinite(bad).all() or bad.mean() > 1.5 * ref.mean()
+
+
+def test_the_undo_works_on_budget_shortened_frames(bundle, frames):
+    """A budget that leaves room for one of three steps on every frame (the step estimate pinned so that it
+    does on any machine): each shortened frame is judged on what it delivers and undone."""
+    eng = Engine(bundle, spec(bundle, "lz", lr=1e3, inner_iter=3), budget_ms=1e5, monitor=MonitorConfig(every=0))
+
+    def pin(e):
+        e._step_ms, e._predict_ms = 0.6e5, 0.0
+
+    ours, ref = _ruinous_stream(bundle, frames, eng, pin)
+    assert eng.stats.budget_shortened == len(frames) and eng.stats.steps == 0
+    assert eng.stats.frames_undone == len(frames)
+    kinds = [e.kind for e in eng.stats.events]
+    assert kinds == ["budget-short", "frame-undone"] * len(frames)
+    np.testing.assert_allclose(ours, ref, rtol=1e-4)
+
+
+def test_low_latency_judges_the_last_update_on_the_next_frame(bundle, frames):
+    """Low-latency mode predicts with the last step's forward, before its update: the next frame's first
+    forward sees that update, and undoes it when it fits worse than the weights its frame started from."""
+    eng = Engine(bundle, spec(bundle, "lz", lr=1e3, inner_iter=1), mode="low-latency", monitor=MonitorConfig(every=0))
+    ours, ref = _ruinous_stream(bundle, frames, eng)
+    undone = [e for e in eng.stats.events if e.kind == "frame-undone"]
+    assert [e.frame for e in undone] == list(range(1, len(frames)))
+    assert all(f"frame {e.frame - 1}'s update" in e.detail for e in undone)
+    np.testing.assert_allclose(ours, ref, rtol=1e-4)
+
+
+class FailingAt:
+    """A real onnxruntime session whose run number `at` is fed an input of the wrong shape, so onnxruntime
+    itself fails there (as a corrupt graph or an exhausted arena would)."""
+
+    def __init__(self, session, at):
+        self.session, self.at, self.calls = session, at, 0
+
+    def run(self, names, feeds):
+        self.calls += 1
+        if self.calls == self.at:
+            feeds = {**feeds, "adapted_feature": feeds["adapted_feature"][..., :-1]}
+        return self.session.run(names, feeds)
+
+    def __getattr__(self, name):
+        return getattr(self.session, name)
+
+
+@pytest.mark.parametrize("name", ["proxytta-fast", "proxytta"])
+def test_a_failure_mid_frame_restores_the_frames_start(bundle, frames, name):
+    """onnxruntime fails at the second inner step: the exception propagates, and the weights, BN tensors and
+    Adam's moments and step count are bit-equal to the frame's start (not one step in)."""
+    eng = Engine(bundle, spec(bundle, name, lr=1e-2, inner_iter=3), monitor=MonitorConfig(every=0))
+    eng.process(frames[0].rgb, frames[0].sparse, 0)
+    before, adam = {k: v.clone() for k, v in eng.weights_state().items()}, _adam_state(eng)
+    clock, adapted = eng.clock, eng.frames_adapted
+    eng.adapt = FailingAt(eng.adapt, at=2)
+    from onnxruntime.capi.onnxruntime_pybind11_state import Fail, InvalidArgument
+
+    with pytest.raises((InvalidArgument, Fail)):
+        eng.process(frames[1].rgb, frames[1].sparse, 1)
+    assert eng.adapt.calls == 2  # the first step had been applied
+    assert all(torch.equal(before[k], v) for k, v in eng.weights_state().items())
+    assert _same_adam(adam, _adam_state(eng)) and all(int(st["step"]) == 3 for st in adam.values())
+    assert (eng.clock, eng.frames_adapted) == (clock, adapted)
+    assert eng.process(frames[1].rgb, frames[1].sparse, 1).steps == 3  # and the next try goes through
+
+
+def test_the_private_backward_falls_back_to_the_public_one_on_any_failure(monkeypatch):
+    """The start-up self-test of autograd's private engine call: a changed signature (or anything else that
+    fails) selects torch.autograd.backward, which gives the same gradient."""
+    import torch.autograd.graph as graph
+
+    from proxytta_edge.edge_runtime import optimizer
+
+    assert optimizer.backward_function(recheck=True)[0] is optimizer._engine_backward
+    monkeypatch.setattr(graph, "_engine_run_backward", lambda tensors, grads: None)  # a changed signature
+    fn, why = optimizer.backward_function(recheck=True)
+    assert fn is optimizer._public_backward and "TypeError" in why
+    x = torch.tensor([1.0, 2.0], requires_grad=True)
+    optimizer.backward(x * 3, torch.ones(2))
+    assert torch.equal(x.grad, torch.tensor([3.0, 3.0]))
+    monkeypatch.setattr(graph, "_engine_run_backward", lambda *a, **kw: None)  # runs, but computes nothing
+    assert optimizer.backward_function(recheck=True)[0] is optimizer._public_backward
+    monkeypatch.undo()
+    assert optimizer.backward_function(recheck=True)[0] is optimizer._engine_backward
 
 
 def test_a_normal_setting_is_never_undone(bundle, frames):
