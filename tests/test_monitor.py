@@ -98,7 +98,8 @@ def test_the_decision_follows_the_known_truth(truth, acts):
     assert decisions[0]["act"] is None and np.isnan(decisions[0]["heldout_p"])  # one probe of a window of 2
     assert (decisions[1]["act"] is not None) == acts
     assert (decisions[1]["heldout_p"] < 0.01) == acts
-    assert (decisions[1]["heldout_worse_share"] > 0.5) == (truth > 1)
+    if truth != 1.0:  # the share of points adapted is worse on says which way the truth goes
+        assert (decisions[1]["heldout_worse_share"] > 0.5) == (truth > 1)
 
 
 def test_the_false_alarm_rate_of_the_test_is_at_most_its_level():
