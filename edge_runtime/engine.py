@@ -58,6 +58,8 @@ class FrameResult:
     # probe frames only: heldout_err_adapted_mm, heldout_err_source_mm, heldout_points; when judged also
     # heldout_p, heldout_worse_share, monitor_action (monitor.py)
     monitor: dict[str, float] | None = None
+    skipped: str | None = None  # why the frame was not adapted on: "paused", "sparse-skip" (None: it was)
+    lr_scale: float = 1.0  # the monitor's learning-rate scale after the frame
 
 
 class Frame(NamedTuple):
@@ -294,7 +296,8 @@ class Engine:
         self.stats.frames_adapted += bool(steps)
         self.stats.lr_scale = self.monitor.lr_scale
         timings["total"] = _ms(t_frame)
-        return FrameResult(depth, losses, timings, steps, events, monitor)
+        return FrameResult(depth, losses, timings, steps, events, monitor,
+                           skip if skip in ("paused", "sparse-skip") else None, self.monitor.lr_scale)
 
     def _encode(self, rgb: np.ndarray, sparse: np.ndarray, timings: dict[str, float]) -> Frame:
         t = time.perf_counter()

@@ -84,7 +84,8 @@ def replay(uri: str, methods: list[MethodSpec], factory: BackendFactory, *, tria
                 rows.append({"method": name, "corruption": corruption or "clean", "trial": trial, "frame": k,
                              "t": frame.t, **(m or {}), **{key: monitor[key] for key in MONITOR_KEYS if key in monitor},
                              **{f"ms_{s}": v for s, v in res.timings_ms.items()}, "steps": res.steps,
-                             **res.losses, "events": ";".join(f"{e.kind}" for e in res.events)})
+                             **res.losses, "events": ";".join(f"{e.kind}" for e in res.events),
+                             "skipped": getattr(res, "skipped", None) or "", "lr_scale": getattr(res, "lr_scale", 1.0)})
                 if trial == 0 and k == panel_at:
                     panel.setdefault("depth", {})[name] = res.depth
                     if hasattr(backend, "weights_state"):  # the adapted weights, for the embedding figure
@@ -118,11 +119,36 @@ def summarise(rows: list[dict[str, Any]], names: list[str], stats: dict[str, lis
         if stats and stats.get(name):
             keys = ("nan_steps", "frames_undone", "budget_skipped", "budget_shortened", "restores")
             entry["guard"] = {k: int(sum(s.get(k, 0) for s in stats[name])) for k in keys}
+        entry["safety"] = safety_counts(mine)
         faith = monitor_faithfulness(rows, name)
         if faith is not None:
             entry["monitor"] = faith
         out[name] = entry
     return out
+
+
+MOSTLY_PAUSED = 0.5  # a method paused for more than this share of its frames is flagged, never read as adapting
+
+
+def safety_counts(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """What the guard and the monitor did to one method's frames (all trials): frames adapted (steps kept),
+    paused by the monitor, undone by the guard, sparse-skipped; monitor probes and actions; the learning-rate
+    scale each trial ended at (mean); `mostly_paused` when more than MOSTLY_PAUSED of the frames were paused."""
+    events = [r.get("events", "").split(";") for r in rows]
+    # a frame-undone event on a frame that kept its steps undid the previous frame's update (low-latency mode)
+    retro = sum(r["steps"] > 0 and "frame-undone" in ev for r, ev in zip(rows, events))
+    last = {}
+    for r in rows:
+        last[r["trial"]] = r.get("lr_scale", 1.0)
+    frames = len(rows)
+    paused = sum(r.get("skipped") == "paused" for r in rows)
+    return {"frames": frames, "adapted": sum(r["steps"] > 0 for r in rows) - retro, "paused": paused,
+            "undone": sum(ev.count("frame-undone") for ev in events),
+            "sparse_skipped": sum(r.get("skipped") == "sparse-skip" for r in rows),
+            "probes": sum("heldout_points" in r for r in rows),
+            "actions": sum(ev.count("monitor-reset") for ev in events),
+            "final_lr_scale": float(np.mean(list(last.values()))) if last else 1.0,
+            "mostly_paused": frames > 0 and paused > MOSTLY_PAUSED * frames}
 
 
 def _pearson(x: list[float], y: list[float]) -> float:
@@ -132,10 +158,12 @@ def _pearson(x: list[float], y: list[float]) -> float:
 
 
 def monitor_faithfulness(rows: list[dict[str, Any]], name: str) -> dict[str, Any] | None:
-    """How well the monitor's held-out error (sparse points withheld from the input) tracks the true error, over
-    the probe frames of one method: Pearson r of held-out vs true MAE (`r_error`), and of the held-out gain
-    (adapted − source, what the monitor acts on) vs the true gain (method − `none` on the same frame and trial,
-    `r_gain`, when `none` ran). None when the method reported no probes."""
+    """How well the monitor's evidence tracks the truth over the probe frames of one method. Against `none` on the
+    same frame and trial (when `none` ran): `r_gain`, Pearson r of the held-out gain (adapted − source, what the
+    monitor judges) and the true gain (method − none MAE); `sign_agreement`, the share of probes where the two
+    gains have the same sign; `actions`, and `false_alarms`, actions on frames where the method was truly better
+    than none. `r_error` (held-out vs true MAE) mostly measures scene difficulty, kept for reference.
+    None when the method reported no probes."""
     probes = [r for r in rows if r["method"] == name and "heldout_err_adapted_mm" in r and "mae_mm" in r]
     if not probes:
         return None
@@ -148,8 +176,14 @@ def monitor_faithfulness(rows: list[dict[str, Any]], name: str) -> dict[str, Any
     }
     paired = [r for r in probes if (r["trial"], r["frame"]) in none]
     if name != "none" and paired:
-        out["r_gain"] = _pearson([r["heldout_err_adapted_mm"] - r["heldout_err_source_mm"] for r in paired],
-                                 [r["mae_mm"] - none[(r["trial"], r["frame"])] for r in paired])
+        held = np.array([r["heldout_err_adapted_mm"] - r["heldout_err_source_mm"] for r in paired])
+        true = np.array([r["mae_mm"] - none[(r["trial"], r["frame"])] for r in paired])
+        acted = np.array([r.get("monitor_action", 0.0) > 0 for r in paired])
+        decided = (held != 0) & (true != 0)
+        out.update(r_gain=_pearson(list(held), list(true)),
+                   sign_agreement=float(np.mean(np.sign(held[decided]) == np.sign(true[decided])))
+                   if decided.any() else float("nan"),
+                   actions=int(acted.sum()), false_alarms=int((acted & (true < 0)).sum()))
     return out
 
 
@@ -196,13 +230,28 @@ def format_robustness(rob: dict[str, Any]) -> str:
 
 
 def format_table(result: ReplayResult) -> str:
+    """Accuracy and latency per method, then what the guard and the monitor did (safety_counts): frames adapted,
+    paused, undone, probes/actions, the final lr scale; a method paused for most of the stream is flagged."""
     head = (f"{'method':<15} {'MAE mm':>16} {'RMSE mm':>16} {'iMAE 1/km':>14} {'iRMSE 1/km':>14} "
-            f"{'ms median':>10} {'ms p95':>8}")
+            f"{'ms median':>10} {'ms p95':>8}  {'adapted':>8} {'paused':>7} {'undone':>7} {'probes/act':>10} {'lr×':>6}")
     shift = f", corrupt={result.corruption}" if result.corruption else ""
     lines = [f"{result.data}{shift}: {result.frames} frames × {result.trials} trial(s)", head, "-" * len(head)]
+    flagged = []
     for name, e in result.methods.items():
         def ms(k: str) -> str:
             return f"{e[k]['mean']:.1f} ± {e[k]['std']:.1f}"
-        lines.append(f"{name:<15} {ms('mae_mm'):>16} {ms('rmse_mm'):>16} {ms('imae_1km'):>14} {ms('irmse_1km'):>14} "
-                     f"{e['latency_ms']['median']:>10.1f} {e['latency_ms']['p95']:>8.1f}")
+        line = (f"{name:<15} {ms('mae_mm'):>16} {ms('rmse_mm'):>16} {ms('imae_1km'):>14} {ms('irmse_1km'):>14} "
+                f"{e['latency_ms']['median']:>10.1f} {e['latency_ms']['p95']:>8.1f}")
+        c = e.get("safety")
+        if c and c["frames"] and (c["adapted"] or c["paused"] or c["undone"] or c["probes"]):
+            mark = " !" if c["mostly_paused"] else ""
+            flagged += [name] if mark else []
+            line += (f"  {c['adapted']:>8} {c['paused']:>7} {c['undone']:>7} {c['probes']:>5}/{c['actions']:<4} "
+                     f"{c['final_lr_scale']:>6.3g}{mark}")
+        lines.append(line)
+    lines.append(f"adapted / paused / undone: frames of all trials ({result.frames * result.trials} per method); "
+                 "probes/act: monitor probe frames / actions; lr×: the learning-rate scale the trials ended at")
+    if flagged:
+        lines.append(f"! paused for most of the stream (> {MOSTLY_PAUSED:.0%} of frames): {', '.join(flagged)} "
+                     "mostly did not adapt; read its row as close to `none`, not as the method adapting")
     return "\n".join(lines)

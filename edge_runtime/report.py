@@ -65,14 +65,18 @@ def _monitor_section(result: ReplayResult, path: Path) -> list[str]:
         return []
     _plot_monitor(result, list(watched), path)
     md = ["", "## Accuracy monitor (held-out sparse points) against the true error", "",
-          "| method | probe frames | held-out MAE adapted / source mm | r(held-out, true MAE) | r(held-out gain, true gain vs none) |",
-          "|---|---|---|---|---|"]
+          "| method | probe frames | held-out MAE adapted / source mm | r(held-out gain, true gain) | sign agreement "
+          "| actions (on truly better frames) |", "|---|---|---|---|---|---|"]
     for n, f in watched.items():
-        gain = f"{f['r_gain']:.2f}" if "r_gain" in f and np.isfinite(f["r_gain"]) else "—"
+        def fig(key: str, fmt: str) -> str:
+            return format(f[key], fmt) if key in f and np.isfinite(f[key]) else "—"
+        acts = f"{f['actions']} ({f['false_alarms']})" if "actions" in f else "—"
         md.append(f"| {n} | {f['probes']} | {f['heldout_err_adapted_mm']:.1f} / {f['heldout_err_source_mm']:.1f} "
-                  f"| {f['r_error']:.2f} | {gain} |")
-    return md + ["", "Pearson r over probe frames (all trials); gain = adapted − source (held-out) against "
-                     "method − none (true MAE, same frame).", "", "![monitor](monitor.png)"]
+                  f"| {fig('r_gain', '.2f')} | {fig('sign_agreement', '.0%')} | {acts} |")
+    return md + ["", "Over probe frames (all trials): gain = adapted − source on the held-out points against method − "
+                     "none in true MAE on the same frame; sign agreement = the share of probes where both gains "
+                     "have the same sign. What the monitor did to each method's frames is in the table's "
+                     "adapted / paused / undone / probes/act / lr× columns.", "", "![monitor](monitor.png)"]
 
 
 def _plot_monitor(result: ReplayResult, names: list[str], path: Path) -> None:

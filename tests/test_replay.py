@@ -53,17 +53,27 @@ def test_replay_command_json_table_and_report(tiny_bundle, tmp_path, capsys):
         assert (report / name).stat().st_size > 0, name
     rows = (report / "frames.csv").read_text().splitlines()
     assert len(rows) == 1 + 3 * 2 * 6  # methods × trials × frames
+    for name, entry in res["methods"].items():  # what the guard and monitor did, per method, beside the accuracy
+        c = entry["safety"]
+        assert c["frames"] == 12 and c["final_lr_scale"] == 1.0 and not c["mostly_paused"]
+        assert c["adapted"] == (0 if name == "none" else 12) and c["paused"] == c["undone"] == c["actions"] == 0
+        assert "guard" in entry  # the older key stays
+    head = next(line for line in lines if line.startswith("method"))
+    assert all(col in head for col in ("adapted", "paused", "undone", "probes/act", "lr×"))
 
 
 def test_torch_backend_agrees_with_onnx_within_one_percent(tiny_bundle, tmp_path, capsys):
     model_dir = tiny_bundle.parent / "model"  # the weights the bundle was exported from (conftest)
     common = ["--bundle", str(tiny_bundle), "--data", TINY_STREAM, "--trials", "1", "--methods",
-              "none,lz-lsm,proxytta-fast,proxytta"]
+              "none,lz-lsm,proxytta-fast,proxytta", "--lr", "0.1"]  # a learning rate that moves the weights
     _, onnx_res = _replay(capsys, *common)
     _, torch_res = _replay(capsys, *common, "--backend", "torch", "--model", str(model_dir))
+    none = onnx_res["methods"]["none"]["mae_mm"]["mean"]
     for name, e in onnx_res["methods"].items():
         a, b = e["mae_mm"]["mean"], torch_res["methods"][name]["mae_mm"]["mean"]
         assert abs(a - b) / b < 0.01, (name, a, b)
+        if name != "none":  # adaptation moved the prediction (1-40 % here), so agreeing means something
+            assert abs(a - none) / none > 0.005 and abs(a - b) < 0.2 * abs(a - none), (name, a, b, none)
 
 
 def test_torch_only_methods_run_on_the_torch_backend(tiny_bundle, tmp_path, capsys):
@@ -172,7 +182,38 @@ def test_monitor_faithfulness_by_hand():
     gain_held, gain_true = [42 - 51, 61 - 54, 52 - 53, 69 - 58], [40 - 50, 60 - 55, 0, 70 - 60]
     assert got["r_gain"] == pytest.approx(np.corrcoef(gain_held, gain_true)[0, 1])
     assert got["heldout_err_adapted_mm"] == pytest.approx(56.0)
+    # signs (held-out, true): (-,-) (+,+) (-,0: undecided) (+,+): all three decided probes agree
+    assert got["sign_agreement"] == 1.0 and got["actions"] == got["false_alarms"] == 0
+    rows[1]["monitor_action"] = 1.0  # an action on frame 0, where the method was truly better: a false alarm
+    rows[3]["monitor_action"] = 1.0  # and one on frame 1, where it was truly worse
+    rows[1]["heldout_err_adapted_mm"] = 60  # now the held-out gain says worse on frame 0
+    got = monitor_faithfulness(rows, "tta")
+    assert got["sign_agreement"] == pytest.approx(2 / 3) and got["actions"] == 2 and got["false_alarms"] == 1
     assert monitor_faithfulness(rows, "none") is None
+
+
+def test_safety_counts_and_the_mostly_paused_flag_by_hand():
+    from proxytta_edge.edge_runtime.metrics import METRICS
+    from proxytta_edge.edge_runtime.replay import ReplayResult, format_table, safety_counts, summarise
+
+    rows = []
+    for t in range(2):
+        for f in range(10):
+            paused = f >= 3  # paused from frame 3 on: 7 of 10 frames
+            rows.append({"method": "tta", "trial": t, "frame": f, **dict.fromkeys(METRICS, 50.0), "ms_total": 1.0,
+                         "steps": 0 if paused or f == 1 else 3, "skipped": "paused" if paused else "",
+                         "events": {1: "frame-undone", 2: "monitor-reset"}.get(f, ""),
+                         "heldout_points": 20.0, "lr_scale": 0.5 if t == 0 else 0.25} if f in (1, 2) else
+                        {"method": "tta", "trial": t, "frame": f, **dict.fromkeys(METRICS, 50.0), "ms_total": 1.0,
+                         "steps": 0 if paused else 3, "skipped": "paused" if paused else "", "events": "",
+                         "lr_scale": 0.5 if t == 0 else 0.25})
+    c = safety_counts(rows)
+    assert c == {"frames": 20, "adapted": 4, "paused": 14, "undone": 2, "sparse_skipped": 0, "probes": 4,
+                 "actions": 2, "final_lr_scale": 0.375, "mostly_paused": True}
+    res = ReplayResult("x", 10, 2, summarise(rows, ["tta"]), rows)
+    table = format_table(res)
+    line = next(x for x in table.splitlines() if x.startswith("tta"))
+    assert line.rstrip().endswith("!") and "paused for most of the stream" in table and "tta mostly did not" in table
 
 
 def test_report_draws_the_proxy_embedding_figure_from_the_bundles_source_model(tiny_bundle, tmp_path, capsys):
