@@ -375,3 +375,55 @@ def test_a_normal_setting_is_never_undone(bundle, frames):
     for k, f in enumerate(frames):
         eng.process(f.rgb, f.sparse, k)
     assert eng.stats.frames_undone == 0 and eng.stats.steps == 3 * len(frames)
+
+
+def test_a_resumed_engine_goes_on_as_if_uninterrupted(bundle, frames, tmp_path):
+    """Saved after a monitor action and its pause, on probation, with a stream-BN schedule running again: the
+    resumed engine's next frames (probes, adapting) equal the uninterrupted one's, and so do the schedule, the back-off and
+    the counters. The caller's frame index restarts at 0, as a restarted service's does."""
+    from proxytta_edge.edge_runtime.statefile import load_state
+
+    s = spec(bundle, "proxytta", lr=1e-3, inner_iter=2, bn="stream-decoder", **DUA)
+    mon = MonitorConfig(every=1, window=1, first=0, holdout=0.5, min_points=1, pause_frames=2, probation=2)
+    a = Engine(bundle, s, monitor=mon)
+    with torch.no_grad():  # a harmful adapted state: the monitor acts on frame 0
+        for n, p in a.bn.items():
+            if n.endswith(".bias"):
+                p.add_(2.0)
+    stream = [frames[k % len(frames)] for k in range(9)]
+    for k, f in enumerate(stream[:4]):  # acts on 0, paused 1-2, adapts again on 3 (a probation probe)
+        a.process(f.rgb, f.sparse, k)
+    assert a.stats.monitor_actions >= 1 and a.monitor.lr_scale <= 0.5 and a.stats.paused_frames >= 2
+    path = tmp_path / "state.safetensors"
+    a.save_state(str(path))
+    b = Engine(bundle, s, monitor=mon)
+    assert b.load_state(str(path)) is None
+    assert (b.clock, b.frames_adapted, b.monitor.paused_until, b.monitor.lr_scale) == \
+        (a.clock, a.frames_adapted, a.monitor.paused_until, a.monitor.lr_scale)
+    assert b.optimizer.param_groups[0]["lr"] == a.optimizer.param_groups[0]["lr"] == 1e-3 * a.monitor.lr_scale
+    for k, f in enumerate(stream[4:]):
+        ra, rb = a.process(f.rgb, f.sparse, 4 + k), b.process(f.rgb, f.sparse, k)
+        assert (ra.steps, ra.skipped, ra.monitor is None) == (rb.steps, rb.skipped, rb.monitor is None), k
+        assert [e.kind for e in ra.events] == [e.kind for e in rb.events]
+        np.testing.assert_allclose(ra.depth, rb.depth, rtol=1e-5, atol=1e-6)
+    assert a.stats.frames_adapted >= 2 and a.stats.monitor_probes == 9  # the resumed frames adapted too
+    wa, wb = a.weights_state(), b.weights_state()
+    assert all(torch.allclose(wa[k], wb[k], rtol=1e-5, atol=1e-7) for k in wa)
+    assert a.frames_adapted == b.frames_adapted and a.stats.to_dict()["frames"] == b.stats.to_dict()["frames"]
+    assert {k: v for k, v in a.stats.to_dict().items() if k != "events"} == \
+        {k: v for k, v in b.stats.to_dict().items() if k != "events"}
+    # a state file from before the engine's schedule was stored still resumes the weights, and says what it lacks
+    from proxytta_edge.edge_runtime.statefile import save_state
+
+    tensors, meta = load_state(path)
+    meta.pop("engine")
+    old = tmp_path / "old.safetensors"
+    save_state(old, {k: v for k, v in tensors.items() if not k.startswith(("last_good.", "pending."))}, meta)
+    c = Engine(bundle, s, monitor=mon)
+    assert c.load_state(str(old)) is None and "start afresh" in c.resume_note
+    assert all(torch.equal(tensors[k], v) for k, v in c.weights_state().items())
+    # one from a newer engine-state format is refused with a clear reason
+    meta["engine"] = {"format": 99}
+    save_state(old, tensors, meta)
+    msg = Engine(bundle, s, monitor=mon).load_state(str(old))
+    assert msg and "engine state format 99" in msg
