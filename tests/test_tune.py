@@ -12,6 +12,7 @@ from proxytta_edge.sweeps.runner import connect
 from tests.conftest import TINY_STREAM
 
 OTHER = TINY_STREAM.replace("seed=5", "seed=6")
+ONE_TRIAL = ("--min-trials", "1")  # the fixture's sweep runs one trial per cell to stay fast
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +44,7 @@ def test_tune_writes_a_preset_file_that_replay_uses(sweep, tiny_bundle, tmp_path
     out, results = sweep
     best_lr = min((1e-4, 3e-3), key=lambda lr: _mae(results, TINY_STREAM, lr))
     path = tmp_path / "presets.json"
-    assert main(["tune", "--sweep", str(out), "--presets", str(path), "--streams", TINY_STREAM]) == 0
+    assert main(["tune", "--sweep", str(out), *ONE_TRIAL, "--presets", str(path), "--streams", TINY_STREAM]) == 0
     presets = load_presets(path)
     assert set(presets) == {"proxytta-fast"}  # none has nothing to tune
     assert presets["proxytta-fast"].lr == best_lr
@@ -60,7 +61,7 @@ def test_tune_chooses_by_the_mean_over_the_validation_streams(sweep, tmp_path):
     out, results = sweep
     mean = {lr: (_mae(results, TINY_STREAM, lr) + _mae(results, OTHER, lr)) / 2 for lr in (1e-4, 3e-3)}
     path = tmp_path / "p.json"
-    assert main(["tune", "--sweep", str(out), "--presets", str(path)]) == 0  # default: every stream of the sweep
+    assert main(["tune", "--sweep", str(out), *ONE_TRIAL, "--presets", str(path)]) == 0  # default: every stream of the sweep
     assert load_presets(path)["proxytta-fast"].lr == min(mean, key=mean.get)
     chosen = json.loads(path.read_text())["chosen"]["proxytta-fast"]
     assert sorted(chosen["streams"]) == sorted([TINY_STREAM, OTHER])
@@ -70,7 +71,7 @@ def test_tune_chooses_by_the_mean_over_the_validation_streams(sweep, tmp_path):
 def test_tune_writes_a_new_bundle_with_its_presets_and_hashes(sweep, tiny_bundle, tmp_path, capsys):
     out, results = sweep
     new = tmp_path / "tuned"
-    assert main(["tune", "--sweep", str(out), "--out", str(new), "--streams", OTHER]) == 0
+    assert main(["tune", "--sweep", str(out), *ONE_TRIAL, "--out", str(new), "--streams", OTHER]) == 0
     best_lr = min((1e-4, 3e-3), key=lambda lr: _mae(results, OTHER, lr))
     bundle = load_bundle(new)  # every listed file present with its sha256
     assert bundle.presets["proxytta-fast"]["lr"] == best_lr
@@ -82,9 +83,9 @@ def test_tune_writes_a_new_bundle_with_its_presets_and_hashes(sweep, tiny_bundle
     info = capsys.readouterr().out
     assert "presets chosen by a sweep" in info and f"lr {best_lr:g}: mae_mm" in info and f"on {OTHER}" in info
     # never over an existing folder; an unknown validation stream is named
-    assert main(["tune", "--sweep", str(out), "--out", str(new)]) == 1
+    assert main(["tune", "--sweep", str(out), *ONE_TRIAL, "--out", str(new)]) == 1
     assert "already exists" in capsys.readouterr().err
-    assert main(["tune", "--sweep", str(out), "--presets", str(tmp_path / "x.json"), "--streams", "tum:/x"]) == 1
+    assert main(["tune", "--sweep", str(out), *ONE_TRIAL, "--presets", str(tmp_path / "x.json"), "--streams", "tum:/x"]) == 1
     assert "'tum:/x' is not a stream of the sweep" in capsys.readouterr().err
 
 
@@ -93,7 +94,7 @@ def test_a_re_export_keeps_the_tuned_presets_of_the_same_weights(sweep, tiny_bun
     weights (graph forms change between kit versions, the model's best settings do not); other weights are refused."""
     out, _ = sweep
     tuned = tmp_path / "tuned"
-    assert main(["tune", "--sweep", str(out), "--out", str(tuned), "--streams", OTHER]) == 0
+    assert main(["tune", "--sweep", str(out), *ONE_TRIAL, "--out", str(tuned), "--streams", OTHER]) == 0
     chosen = load_bundle(tuned).manifest["presets_chosen"]
     model_dir = tiny_bundle.parent / "model"
     again = tmp_path / "again"
@@ -132,3 +133,34 @@ def test_bad_preset_files_are_refused_in_one_line(tiny_bundle, tmp_path, capsys,
     assert main(["replay", "--bundle", str(tiny_bundle), "--presets", str(path), "--quiet"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and str(path) in err[0]
+
+
+def test_tune_refuses_a_sweep_with_fewer_than_three_trials(sweep, tmp_path, capsys):
+    out, _ = sweep
+    assert main(["tune", "--sweep", str(out), "--presets", str(tmp_path / "p.json")]) == 1
+    err = capsys.readouterr().err
+    assert "1 trial(s) per cell" in err and "at least 3" in err and not (tmp_path / "p.json").exists()
+
+
+def _row(lr, value, std, streams=("a", "b")):
+    return {"setting": {"lr": lr}, "spec": {}, "value": value, "latency_ms": 1.0, "complete": True,
+            "streams": list(streams), "per_stream": {d: {"mae_mm": {"mean": value, "std": std}} for d in streams}}
+
+
+def test_tune_keeps_the_paper_default_when_cells_tie():
+    """Cells whose differences are within the trials' spread: the paper's default stays, and the margins that
+    say so are reported; a winner clearly beyond the spread replaces it."""
+    from proxytta_edge.sweeps.tune import decide
+
+    default, none = _row(2e-4, 50.10, 0.2), _row(0.0, 50.3, 0.2)
+    tie = [_row(2e-5, 50.00, 0.2), default, _row(1e-4, 50.05, 0.2)]
+    d = decide(tie, default, none)
+    assert d["chosen"] is default and d["kept_default"] and d["winner"]["setting"] == {"lr": 2e-5}
+    assert d["over_runner_up"]["value"] == pytest.approx(0.05) and d["over_runner_up"]["spread"] == pytest.approx(0.2 * 2 ** 0.5)
+    assert d["over_none"]["value"] == pytest.approx(0.2)  # the chosen (default) against none
+    clear = [_row(2e-5, 48.0, 0.2), default]
+    d = decide(clear, default, none)
+    assert d["chosen"]["setting"] == {"lr": 2e-5} and not d["kept_default"]
+    assert d["over_none"]["value"] == pytest.approx(2.3) and d["over_runner_up"]["value"] == pytest.approx(2.1)
+    d = decide(tie, None, None)  # the default was not swept: the lowest wins, no margin over none
+    assert d["chosen"]["setting"] == {"lr": 2e-5} and d["over_none"] is None and d["default_setting"] is None
