@@ -9,10 +9,13 @@ extra pass). Everything constant per bundle (sessions, null feature, the layer's
 constant per frame (encoder features, loss masks, edge weights) once a frame.
 
 Safety at batch 1 (guard.py, monitor.py): a frame with fewer than `min_sparse_points` sparse points is predicted
-with the current weights and not adapted on ("sparse-skip"); a divergence or collapse rolls back to the last good
-snapshot (weights, BN statistics and Adam state, taken while the loss is stable), or resets to the source when that
-fails too; on probe frames the accuracy monitor scores adapted against source on held-out sparse points, and resets
-and pauses adaptation when it is measurably worse.
+with the current weights and not adapted on ("sparse-skip"); a frame whose updated weights fit it worse than the
+weights it started from (judged on the delivered prediction, so at one inner step too; in low-latency mode the last
+update is judged by the next frame's first step) is undone; any exception inside a frame restores the frame's start
+(weights, BN statistics, Adam's moments and step) before it propagates; a divergence or collapse rolls back to the
+last good snapshot (taken while the loss is stable), or resets to the source when that fails too; on probe frames
+the accuracy monitor tests adapted against source on held-out sparse points, and resets and pauses adaptation when
+it is significantly worse (docs/SAFETY.md).
 
 Full variant BatchNorm (methods.py): the decoder BNs normalise with (1−α_t)·running + α_t·frame statistics; the
 engine feeds the running statistics and α_t and, for methods that track them, carries the predict pass's mixture
@@ -29,8 +32,7 @@ import copy
 import hashlib
 import json
 import time
-from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 import torch
@@ -42,59 +44,11 @@ from .layer import make_adaptation_layer
 from .methods import MethodSpec
 from .monitor import AccuracyMonitor, MonitorConfig
 from .optimizer import Adam, backward, backward_function, torch_threads
+from .results import EngineStats, Frame, FrameResult
 from .statefile import StateError, load_engine_state, save_engine_state
 
 MODES = ("adapt-then-predict", "low-latency")
 STAGES = ("encode", "proxy_target", "adapt_step", "backward_optimizer", "predict", "monitor")
-
-
-@dataclass
-class FrameResult:
-    depth: np.ndarray  # H×W metres
-    losses: dict[str, float]  # of the last inner step
-    timings_ms: dict[str, float]  # per stage, and "total"
-    steps: int  # inner steps actually applied
-    events: list[Event] = field(default_factory=list)
-    # probe frames only: heldout_err_adapted_mm, heldout_err_source_mm, heldout_points; when judged also
-    # heldout_p, heldout_worse_share, monitor_action (monitor.py)
-    monitor: dict[str, float] | None = None
-    skipped: str | None = None  # why the frame was not adapted on: "paused", "sparse-skip" (None: it was)
-    lr_scale: float = 1.0  # the monitor's learning-rate scale after the frame
-
-
-class Frame(NamedTuple):
-    """What encode gives once a frame: the image feature (torch view), the decoder features, the loss constants."""
-    image_feature: torch.Tensor
-    feats: dict[str, np.ndarray]
-    constants: dict[str, np.ndarray]
-
-
-@dataclass
-class EngineStats:
-    frames: int = 0
-    steps: int = 0
-    nan_steps: int = 0
-    budget_skipped: int = 0
-    budget_shortened: int = 0
-    restores: int = 0  # rollbacks + resets to source, by the guard or the monitor
-    rollbacks: int = 0  # to the last good snapshot
-    sparse_skipped: int = 0
-    frames_adapted: int = 0  # frames whose steps were kept
-    frames_undone: int = 0  # frames whose steps were undone: the weights they delivered fitted worse
-    snapshots: int = 0
-    monitor_probes: int = 0
-    monitor_actions: int = 0
-    paused_frames: int = 0
-    lr_scale: float = 1.0  # the monitor's learning-rate scale at the last frame
-    events: list[Event] = field(default_factory=list)
-
-    COUNTERS = ("frames", "steps", "nan_steps", "budget_skipped", "budget_shortened", "restores", "rollbacks",
-                "sparse_skipped", "frames_adapted", "frames_undone", "snapshots", "monitor_probes", "monitor_actions",
-                "paused_frames")
-
-    def to_dict(self) -> dict[str, Any]:
-        return {**{k: getattr(self, k) for k in self.COUNTERS}, "lr_scale": self.lr_scale,
-                "events": [e.to_dict() for e in self.events]}
 
 
 def _kit_error(msg: str) -> Exception:

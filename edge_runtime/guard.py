@@ -31,8 +31,8 @@ class GuardConfig:
 @dataclass
 class Event:
     frame: int
-    kind: str  # "nan-step", "frame-undone", "divergence", "collapse", "rollback", "reset", "sparse-skip", "budget-skip",
-    #            "budget-short", "monitor-rollback", "monitor-resume", "state-load-failed"
+    kind: str  # "nan-step", "frame-undone", "divergence", "collapse", "reset", "sparse-skip", "budget-skip",
+    #            "budget-short", "monitor-reset", "state-load-failed"
     detail: str
 
     def to_dict(self) -> dict:
