@@ -127,13 +127,14 @@ def summarise(rows: list[dict[str, Any]], names: list[str], stats: dict[str, lis
     return out
 
 
-MOSTLY_PAUSED = 0.5  # a method paused for more than this share of its frames is flagged, never read as adapting
+MOSTLY_PAUSED = 0.5  # a method paused or undone on more than this share of its frames is flagged, never read as adapting
 
 
 def safety_counts(rows: list[dict[str, Any]]) -> dict[str, Any]:
     """What the guard and the monitor did to one method's frames (all trials): frames adapted (steps kept),
     paused by the monitor, undone by the guard, sparse-skipped; monitor probes and actions; the learning-rate
-    scale each trial ended at (mean); `mostly_paused` when more than MOSTLY_PAUSED of the frames were paused."""
+    scale each trial ended at (mean); `mostly_paused` when more than MOSTLY_PAUSED of the frames were paused,
+    `mostly_undone` when more than that share were undone."""
     events = [r.get("events", "").split(";") for r in rows]
     # a frame-undone event on a frame that kept its steps undid the previous frame's update (low-latency mode)
     retro = sum(r["steps"] > 0 and "frame-undone" in ev for r, ev in zip(rows, events))
@@ -142,13 +143,15 @@ def safety_counts(rows: list[dict[str, Any]]) -> dict[str, Any]:
         last[r["trial"]] = r.get("lr_scale", 1.0)
     frames = len(rows)
     paused = sum(r.get("skipped") == "paused" for r in rows)
+    undone = sum(ev.count("frame-undone") for ev in events)
     return {"frames": frames, "adapted": sum(r["steps"] > 0 for r in rows) - retro, "paused": paused,
-            "undone": sum(ev.count("frame-undone") for ev in events),
+            "undone": undone,
             "sparse_skipped": sum(r.get("skipped") == "sparse-skip" for r in rows),
             "probes": sum("heldout_points" in r for r in rows),
             "actions": sum(ev.count("monitor-reset") for ev in events),
             "final_lr_scale": float(np.mean(list(last.values()))) if last else 1.0,
-            "mostly_paused": frames > 0 and paused > MOSTLY_PAUSED * frames}
+            "mostly_paused": frames > 0 and paused > MOSTLY_PAUSED * frames,
+            "mostly_undone": frames > 0 and undone > MOSTLY_PAUSED * frames}
 
 
 def _pearson(x: list[float], y: list[float]) -> float:
@@ -244,7 +247,7 @@ def format_table(result: ReplayResult) -> str:
                 f"{e['latency_ms']['median']:>10.1f} {e['latency_ms']['p95']:>8.1f}")
         c = e.get("safety")
         if c and c["frames"] and (c["adapted"] or c["paused"] or c["undone"] or c["probes"]):
-            mark = " !" if c["mostly_paused"] else ""
+            mark = " !" if c["mostly_paused"] or c.get("mostly_undone") else ""
             flagged += [name] if mark else []
             line += (f"  {c['adapted']:>8} {c['paused']:>7} {c['undone']:>7} {c['probes']:>5}/{c['actions']:<4} "
                      f"{c['final_lr_scale']:>6.3g}{mark}")
@@ -252,6 +255,7 @@ def format_table(result: ReplayResult) -> str:
     lines.append(f"adapted / paused / undone: frames of all trials ({result.frames * result.trials} per method); "
                  "probes/act: monitor probe frames / actions; lr×: the learning-rate scale the trials ended at")
     if flagged:
-        lines.append(f"! paused for most of the stream (> {MOSTLY_PAUSED:.0%} of frames): {', '.join(flagged)} "
-                     "mostly did not adapt; read its row as close to `none`, not as the method adapting")
+        lines.append(f"! paused or undone on most of the stream (> {MOSTLY_PAUSED:.0%} of frames): "
+                     f"{', '.join(flagged)} mostly did not adapt; read its row as close to `none`, not as the method "
+                     "adapting")
     return "\n".join(lines)

@@ -55,7 +55,7 @@ def test_replay_command_json_table_and_report(tiny_bundle, tmp_path, capsys):
     assert len(rows) == 1 + 3 * 2 * 6  # methods × trials × frames
     for name, entry in res["methods"].items():  # what the guard and monitor did, per method, beside the accuracy
         c = entry["safety"]
-        assert c["frames"] == 12 and c["final_lr_scale"] == 1.0 and not c["mostly_paused"]
+        assert c["frames"] == 12 and c["final_lr_scale"] == 1.0 and not c["mostly_paused"] and not c["mostly_undone"]
         assert c["adapted"] == (0 if name == "none" else 12) and c["paused"] == c["undone"] == c["actions"] == 0
         assert "guard" in entry  # the older key stays
     head = next(line for line in lines if line.startswith("method"))
@@ -209,11 +209,12 @@ def test_safety_counts_and_the_mostly_paused_flag_by_hand():
                          "lr_scale": 0.5 if t == 0 else 0.25})
     c = safety_counts(rows)
     assert c == {"frames": 20, "adapted": 4, "paused": 14, "undone": 2, "sparse_skipped": 0, "probes": 4,
-                 "actions": 2, "final_lr_scale": 0.375, "mostly_paused": True}
+                 "actions": 2, "final_lr_scale": 0.375, "mostly_paused": True, "mostly_undone": False}
     res = ReplayResult("x", 10, 2, summarise(rows, ["tta"]), rows)
     table = format_table(res)
     line = next(x for x in table.splitlines() if x.startswith("tta"))
-    assert line.rstrip().endswith("!") and "paused for most of the stream" in table and "tta mostly did not" in table
+    assert line.rstrip().endswith("!") and "paused or undone on most of the stream" in table
+    assert "tta mostly did not" in table
 
 
 def test_report_draws_the_proxy_embedding_figure_from_the_bundles_source_model(tiny_bundle, tmp_path, capsys):
