@@ -1,6 +1,6 @@
 """Networks by name or import path (`--arch`), and the identity of a model's weights.
 
-`--arch edgedc` / `--arch msgchn` name the kit's networks; `--arch package.module:Class` any class that implements
+`--arch edgedc` / `--arch msgchn` / `--arch mobilenet-dc` name the kit's networks; `--arch package.module:Class` any class that implements
 the contract of export/model.py (docs/BRING_YOUR_OWN_NETWORK.md): built as `Class(ModelConfig)`, from the
 config.json saved beside its weights, whose `arch` field holds the name or path."""
 from __future__ import annotations
@@ -15,7 +15,8 @@ import torch
 
 from proxytta_edge.adapters.errors import KitError
 
-ARCHS = {"edgedc": "proxytta_edge.export.model:EdgeDC", "msgchn": "proxytta_edge.export.msgchn:MSGCHN"}
+ARCHS = {"edgedc": "proxytta_edge.export.model:EdgeDC", "msgchn": "proxytta_edge.export.msgchn:MSGCHN",
+         "mobilenet-dc": "proxytta_edge.export.mobilenet_dc:MobileNetDC"}
 CONTRACT = ("encode", "adapt", "decode", "proxy_feature", "decoder_modules", "decoder_batchnorms", "null_image")
 
 

@@ -175,6 +175,54 @@ def split_mobilenet_v2(specs: list[ConvSpec], where: str) -> tuple[ConvSpec, lis
     return stem, blocks, specs[i:]
 
 
+# MobileNetV2 1.0 (Sandler et al. 2018, table 2): expansion t, channels c, repeats n, first stride s
+MOBILENET_V2 = ((1, 16, 1, 1), (6, 24, 2, 2), (6, 32, 3, 2), (6, 64, 4, 2), (6, 96, 3, 1), (6, 160, 3, 2),
+                (6, 320, 1, 1))
+
+
+def mobilenet_v2_layout(output_stride: int = 32) -> tuple[ConvSpec, list]:
+    """MobileNetV2 1.0's stem and blocks, built without any weights folder (a network built on it must load from
+    its own safetensors alone). `output_stride` 16: the last stride-2 block runs at stride 1 and the blocks after it
+    are dilated by 2 (DeepLab's layout)."""
+    def conv(key: str, cout: int, cin: int, k: int = 1, stride: int = 1, dil: int = 1, groups: int = 1,
+             act: str = "relu6") -> ConvSpec:
+        return ConvSpec(key, cout, cin, k, stride, dil, groups, "SAME", act)
+
+    stem, blocks, cin, stride, dil = conv("stem", 32, 3, 3, 2), [], 32, 2, 1
+    for t, c, n, s in MOBILENET_V2:
+        for i in range(n):
+            s_i = s if i == 0 else 1
+            if s_i == 2 and stride >= output_stride:
+                s_i, next_dil = 1, dil * 2
+            else:
+                next_dil = dil
+                stride *= s_i
+            hidden = cin * t
+            key = f"block{len(blocks)}"
+            blocks.append((conv(f"{key}.expand", hidden, cin) if t != 1 else None,
+                           conv(f"{key}.dw", hidden, 1, 3, s_i, dil, hidden),
+                           conv(f"{key}.project", c, hidden, act="none")))
+            dil = next_dil
+            cin = c
+    return stem, blocks
+
+
+def load_body(body: "MobileNetV2Body", name: str) -> None:
+    """Copy the pretrained MobileNetV2 body of the weights folder `name` into `body`; the folder's layer list
+    must have the body's layout (strides, dilations, channels, padding, activations)."""
+    folder = weights_folder(name)
+    specs, _ = read_layers(folder)
+    where = str(folder / "layers.json")
+    stem, blocks, _rest = split_mobilenet_v2(specs, where)
+    theirs = [stem] + [s for b in blocks for s in b if s is not None]
+    ours = [c.spec for c in body.convs()]
+    def layout(s: ConvSpec) -> tuple:
+        return (s.cout, s.cin, s.k, s.stride, s.dilation, s.groups, s.padding, s.act)
+    if [layout(s) for s in theirs] != [layout(s) for s in ours]:
+        raise KitError(f"{where}: its MobileNetV2 body is not the layout the network was built with")
+    load_convs(body.convs(), theirs, read_tensors(folder), str(folder / "weights.safetensors"))
+
+
 def load_convs(convs: list[TFConv], specs: list[ConvSpec], tensors: dict[str, torch.Tensor], where: str) -> None:
     """Copy each spec's (weight, bias) into the matching TFConv, in order; shapes must agree."""
     if len(convs) != len(specs):

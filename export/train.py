@@ -56,6 +56,9 @@ class TrainPreset:
     # how m_φ starts stage a: "kaiming" (the official code: a random conv, which stage a's 150 steps never fully
     # recover: +3.5 to +10.7 % validation MAE over stage 0 in every model trained so far) or "identity"
     adapter_init: str = "kaiming"
+    # > 0: the network starts from pretrained weights (its `load_pretrained`, from the shared weights folder) and
+    # stage 0 fine-tunes those layers (its `pretrained_parameters`) at this learning rate, the rest at stage0.lr
+    pretrained_lr: float = 0.0
 
 
 # the real target streams (tum_fr1_rpy_late, tum_fr1_desk, NYU) are never trained on
@@ -121,6 +124,13 @@ PRESETS: dict[str, TrainPreset] = {
 }
 
 
+# MobileNet-DC (export/mobilenet_dc.py): the ImageNet MobileNetV2 encoder fine-tuned at a fifth of the new layers'
+# learning rate, on registered 7-Scenes colour, synthetic scenes and the RealSense frame, m_φ from the identity
+PRESETS["mobilenet-dc"] = TrainPreset(
+    "mobilenet-dc", train=registered([f"synthetic:indoor?frames=400&seed=1&size=240x320&{_H1}", *SOURCE_TRAIN[1:]]),
+    val=registered(SOURCE_VAL), batch=8, stage0=StageConfig(8, 220, 1e-3), stage_a=StageConfig(1, 60, 5e-4),
+    stage_b=StageConfig(1, 100, 1e-3), model={"arch": "mobilenet-dc", "width": 32}, augment=True,
+    adapter_init="identity", pretrained_lr=2e-4)
 # the camera recipe on registered 7-Scenes colour: does an image aligned with its depth teach the network to use it?
 PRESETS["camera-reg"] = replace(PRESETS["camera"], name="camera-reg", train=registered(SOURCE_TRAIN),
                                 val=registered(SOURCE_VAL))
@@ -318,6 +328,15 @@ class Stage:
             save_state(self.ckpt, {**tensors, **opt_t}, {"stage": self.name, "epoch": epoch + 1, "optimizer": opt_meta})
 
 
+def stage0_parameters(model: ContractNet, preset: TrainPreset) -> list:
+    """Every parameter at stage0.lr, or (pretrained_lr > 0) two groups: the pretrained layers at their own rate."""
+    if preset.pretrained_lr <= 0:
+        return list(model.parameters())
+    pre = {id(p) for p in model.pretrained_parameters()}
+    return [{"params": [p for p in model.parameters() if id(p) in pre], "lr": preset.pretrained_lr},
+            {"params": [p for p in model.parameters() if id(p) not in pre]}]
+
+
 def warm_start(model: torch.nn.Module, model_dir: Path) -> int:
     """Copy every weight of `model_dir`'s network whose name and shape match into `model` (a warm start: the new
     modules, e.g. the propagation head, keep their initialisation). Returns how many tensors were copied."""
@@ -358,6 +377,10 @@ def train(preset: TrainPreset, out: str | Path, progress: bool = True) -> dict[s
     heads = ProxyHeads(model.proxy_channels, model.cfg.proxy_hidden, model.cfg.proxy_out, model.cfg.tau)
     if preset.init:
         warm_start(model, REPO / preset.init)
+    if preset.pretrained_lr > 0:
+        if not hasattr(model, "load_pretrained"):
+            raise KitError(f"preset {preset.name}: arch '{model.cfg.arch}' has no pretrained layers to load")
+        model.load_pretrained()  # a resumed stage loads its checkpoint over them
     rng = np.random.default_rng(preset.seed)
 
     sparse_aug = SparseAugment() if preset.augment else None
@@ -380,7 +403,7 @@ def train(preset: TrainPreset, out: str | Path, progress: bool = True) -> dict[s
     real_adapter = model.adapter
     model.adapter = torch.nn.Identity()
     model.train()
-    backbone = [p for p in model.parameters()]
+    backbone = stage0_parameters(model, preset)
     Stage("0", out, preset.stage0, log).run({"model": model}, backbone, supervised_step, validate, preset.seed)
     model.adapter = real_adapter
     if preset.adapter_init == "identity":
