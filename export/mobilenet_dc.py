@@ -21,6 +21,16 @@ from .model import EdgeDC, ModelConfig, conv_bn
 from .pretrained import MobileNetV2Body, load_body, mobilenet_v2_layout
 
 ENCODERS = {"mobilenet_v2_imagenet": 32, "deeplabv3_mobilenet_v2_coco_voc": 16}  # weights folder: output stride
+DEFAULT_ENCODER = "mobilenet_v2_imagenet"
+# what a model card names as the encoder's starting point (from the folders' ATTRIBUTION.txt)
+SOURCES = {
+    "mobilenet_v2_imagenet": "MobileNetV2 1.0 (Sandler et al. 2018) trained on ImageNet-1k classification; "
+                             "google-coral/test_data @ 104342d, mobilenet_v2_1.0_224_quant.tflite, dequantised; "
+                             "Apache-2.0",
+    "deeplabv3_mobilenet_v2_coco_voc": "the MobileNetV2 1.0 backbone of DeepLabv3 trained on COCO, then PASCAL VOC "
+                                       "2012 segmentation; google-coral/test_data @ 104342d, "
+                                       "deeplabv3_mnv2_pascal_quant.tflite, dequantised; Apache-2.0",
+}
 INPUT_SCALE = 128.0 / 255.0  # the published networks take (u8 - 128) / 128 = (rgb - 128/255) / (128/255)
 
 
@@ -46,7 +56,7 @@ class PyramidImageBranch(nn.Module):
 class MobileNetDC(EdgeDC):
     def __init__(self, cfg: ModelConfig):
         super().__init__(cfg)
-        self.encoder_name = str(cfg.extra.get("encoder", "mobilenet_v2_imagenet"))
+        self.encoder_name = str(cfg.extra.get("encoder", DEFAULT_ENCODER))
         if self.encoder_name not in ENCODERS:
             raise ValueError(f"extra.encoder '{self.encoder_name}' is not one of {', '.join(ENCODERS)}")
         self.img = PyramidImageBranch(cfg.width, ENCODERS[self.encoder_name])
@@ -56,6 +66,9 @@ class MobileNetDC(EdgeDC):
     def load_pretrained(self) -> None:
         """The encoder's weights from the pretrained weights folder (training's start; never at load time)."""
         load_body(self.img.body, self.encoder_name)
+
+    def pretrained_source(self) -> str:
+        return SOURCES[self.encoder_name]
 
     def pretrained_parameters(self) -> list[nn.Parameter]:
         return list(self.img.body.parameters())

@@ -128,7 +128,7 @@ PRESETS: dict[str, TrainPreset] = {
 # learning rate, on registered 7-Scenes colour, synthetic scenes and the RealSense frame, m_φ from the identity
 PRESETS["mobilenet-dc"] = TrainPreset(
     "mobilenet-dc", train=registered([f"synthetic:indoor?frames=400&seed=1&size=240x320&{_H1}", *SOURCE_TRAIN[1:]]),
-    val=registered(SOURCE_VAL), batch=8, stage0=StageConfig(8, 220, 1e-3), stage_a=StageConfig(1, 60, 5e-4),
+    val=registered(SOURCE_VAL), batch=8, stage0=StageConfig(6, 220, 1e-3), stage_a=StageConfig(1, 60, 5e-4),
     stage_b=StageConfig(1, 100, 1e-3), model={"arch": "mobilenet-dc", "width": 32}, augment=True,
     adapter_init="identity", pretrained_lr=2e-4)
 # the camera recipe on registered 7-Scenes colour: does an image aligned with its depth teach the network to use it?
@@ -455,6 +455,7 @@ def train(preset: TrainPreset, out: str | Path, progress: bool = True) -> dict[s
                "sources_used": train_bank.used, "val_sources_used": val_bank.used,
                "val": val, "val_null_image": evaluate(model, val_bank, image="null"),
                "proxy_val": {"proxy_loss": proxy_loss(model, heads, val_bank)}, "target_ema": ema,
+               "pretrained": model.pretrained_source() if preset.pretrained_lr > 0 else None,
                "train_seconds": round(sum(r.get("seconds", 0.0) for r in _read_log(log_path)), 1),
                "wall_seconds_this_run": round(time.time() - t_start, 1)}
     save_model(model, heads, out, {"train_summary.json": json.dumps(figures, indent=2)})

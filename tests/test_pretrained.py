@@ -80,3 +80,72 @@ def test_missing_or_broken_folder_is_a_clear_error(tmp_path, monkeypatch):
     (dst / "layers.json").write_text(json.dumps(doc))
     with pytest.raises(KitError, match="layers.json: not a layer list"):
         load_network("mobilenet_v2_imagenet")
+
+
+# -- mobilenet-dc -----------------------------------------------------------------------------------------------
+def _tiny_net(seed: int = 0):
+    from proxytta_edge.export.archs import build_network
+    from proxytta_edge.export.model import ModelConfig
+    from proxytta_edge.export.proxy import ProxyHeads
+
+    torch.manual_seed(seed)
+    model = build_network(ModelConfig(arch="mobilenet-dc", width=8, proxy_hidden=32, proxy_out=32))
+    return model.eval(), ProxyHeads(model.proxy_channels, 32, 32).eval()
+
+
+def test_encoder_loads_the_pretrained_body_and_its_own_learning_rate():
+    from proxytta_edge.export.train import PRESETS, stage0_parameters
+
+    _weights("mobilenet_v2_imagenet")
+    model, _ = _tiny_net()
+    model.load_pretrained()
+    classifier, _ = load_network("mobilenet_v2_imagenet")
+    x = torch.rand(1, 3, 48, 64)
+    with torch.no_grad():  # the network's input scaling is the published one: the same taps
+        ours = model.img.body((x - model.mean) / model.std)
+        theirs = classifier.body(pretrained.image_input((x[0] * 255).permute(1, 2, 0).numpy(), (1 / 128, 128.0)))
+    assert [t.shape[1] for t in ours] == [16, 24, 32, 96, 320]
+    for a, b in zip(ours, theirs):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
+    groups = stage0_parameters(model, PRESETS["mobilenet-dc"])
+    assert groups[0]["lr"] == PRESETS["mobilenet-dc"].pretrained_lr
+    assert sum(p.numel() for p in groups[0]["params"]) == 1_795_936  # MobileNetV2 1.0 up to stride 32
+    assert {id(p) for p in groups[1]["params"]} & {id(p) for p in model.img.body.parameters()} == set()
+
+
+def test_the_image_reaches_decode_only_through_the_adaptation_layer():
+    model, _ = _tiny_net()
+    sparse = (torch.rand(1, 1, 48, 64) < 0.05) * 2.0
+    with torch.no_grad():
+        f1 = model.encode(torch.rand(1, 3, 48, 64), sparse)
+        f2 = model.encode(torch.rand(1, 3, 48, 64), sparse)
+    assert f1.image.shape == (1, 8, 12, 16)  # m_φ's input: width channels at 1/4
+    assert not torch.equal(f1.image, f2.image)
+    for a, b in zip(f1[1:], f2[1:]):
+        assert torch.equal(a, b)
+
+
+def test_tiny_mobilenet_dc_exports_and_verifies(tmp_path):
+    """The frozen encoder (depthwise convs, asymmetric pads at these odd strides) runs forward in encode only;
+    the gradient graphs hold none of it; `proxytta verify`'s checks (run by the export on the written bundle):
+    every graph matches torch, the gradient its finite differences."""
+    import onnx
+
+    from proxytta_edge.export.bundle_writer import export_bundle
+    from tests.conftest import TINY_SIZE, TINY_STREAM
+
+    model, heads = _tiny_net()
+    out = tmp_path / "bundle"
+    result = export_bundle(model, heads, *TINY_SIZE, out, variants=("fast",), parity_uri=TINY_STREAM,
+                           parity_frames=1, progress=False)
+    assert result.ok, [c.name for c in result.checks if not c.ok]
+    assert any("finite-diff" in c.name for c in result.checks)
+    assert json.loads((out / "manifest.json").read_text())["model"]["arch"] == "mobilenet-dc"
+
+    def depthwise_3x3(name: str) -> int:
+        g = onnx.load(str(out / name)).graph
+        shapes = {i.name: list(i.dims) for i in g.initializer}
+        return sum(1 for n in g.node if n.op_type == "Conv" and shapes.get(n.input[1], [0])[1:] == [1, 3, 3]
+                   and any(a.name == "group" and a.i > 1 for a in n.attribute))
+    assert depthwise_3x3("encode.onnx") == 17  # one per inverted residual block
+    assert depthwise_3x3("adapt_step.onnx") == 0 and depthwise_3x3("predict.onnx") == 0
