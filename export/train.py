@@ -125,11 +125,16 @@ PRESETS: dict[str, TrainPreset] = {
 
 
 # MobileNet-DC (export/mobilenet_dc.py): the ImageNet MobileNetV2 encoder fine-tuned at a fifth of the new layers'
-# learning rate, on registered 7-Scenes colour, synthetic scenes and the RealSense frame, m_φ from the identity
+# learning rate, m_φ from the identity. Registered 7-Scenes colour (two harris samplings of each frame), synthetic
+# scenes and the RealSense frame, sparse input as the evaluation samples it (harris 0.5 %, up to 30 % of the points
+# dropped), no photometric or sparse-pattern augmentation: with them (densities down to 0.05 %, lines, holes) the
+# network leaned on the kitchen's appearance and its MAE on NYU reached 2.5× nearest fill half-way through stage 0
+_MDC_7S = "7scenes:{real}/sevenscenes_redkitchen?frames=0:450&register=1&size=240x320&sparse=harris"
 PRESETS["mobilenet-dc"] = TrainPreset(
-    "mobilenet-dc", train=registered([f"synthetic:indoor?frames=400&seed=1&size=240x320&{_H1}", *SOURCE_TRAIN[1:]]),
-    val=registered(SOURCE_VAL), batch=8, stage0=StageConfig(6, 220, 1e-3), stage_a=StageConfig(1, 60, 5e-4),
-    stage_b=StageConfig(1, 100, 1e-3), model={"arch": "mobilenet-dc", "width": 32}, augment=True,
+    "mobilenet-dc", train=["synthetic:indoor?frames=400&seed=1&size=240x320&sparse=harris", _MDC_7S,
+                           _MDC_7S + "&trial=1", "graspnet:{real}/realsense_d435?size=240x320&sparse=harris"],
+    val=registered(SOURCE_VAL), batch=8, stage0=StageConfig(5, 220, 1e-3), stage_a=StageConfig(1, 60, 5e-4),
+    stage_b=StageConfig(1, 100, 1e-3), model={"arch": "mobilenet-dc", "width": 32}, augment=False,
     adapter_init="identity", pretrained_lr=2e-4)
 # the camera recipe on registered 7-Scenes colour: does an image aligned with its depth teach the network to use it?
 PRESETS["camera-reg"] = replace(PRESETS["camera"], name="camera-reg", train=registered(SOURCE_TRAIN),
