@@ -95,7 +95,7 @@ def _image_gap(res: dict[str, Any]) -> float:
     return s["(I0,z)"]["mae_mm"] / s["(I,z)"]["mae_mm"] - 1.0
 
 
-# the issue's targets: data set → (least gain over nearest fill, least null-image gap); None = not asked
+# the targets: data set → (least gain over nearest fill, least null-image gap); None = not asked
 TARGET_GOALS = {"source_val": (None, 0.10), "TUM fr1/desk": (0.30, 0.10), "TUM fr1/rpy (late)": (0.30, 0.10),
                 "NYU v2 (3 test frames)": (0.25, None)}
 # a network with a pretrained image encoder must use its image on the real targets, and carry it there
@@ -145,7 +145,7 @@ def write_card(out_dir: Path, command: str, summary: dict[str, Any], figures: di
             s = res["sensitivity"]
             lines.append(f"| {data} | {s['(I,z)']['mae_mm']:.1f} | {s['(I0,z)']['mae_mm']:.1f} | "
                          f"{s['(I,z0)']['mae_mm']:.1f} | {100 * _image_gap(res):+.1f} % |")
-    lines += ["", "## Targets (issue 14), measured", "", "| data | better than nearest fill | goal | "
+    lines += ["", "## Targets, measured", "", "| data | better than nearest fill | goal | "
               "null image worse by | goal |", "|---|---|---|---|---|"]
     for data, (gain_goal, gap_goal) in PRESET_GOALS.get(pre["name"], TARGET_GOALS).items():
         res = figures.get(data)
