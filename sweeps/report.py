@@ -134,6 +134,17 @@ def _ms(e: dict[str, Any], k: str) -> str:
     return f"{e[k]['mean']:.1f} ± {e[k]['std']:.1f}"
 
 
+def _safety(e: dict[str, Any]) -> str:
+    """What the guard and the monitor did to a cell's frames (replay's safety_counts): adapted | paused | undone |
+    probes/actions | final lr scale, with a flag when the method mostly did not adapt."""
+    c = e.get("safety")
+    if not c or not c["frames"]:
+        return "| | | | |"
+    flag = " (mostly not adapted)" if c.get("mostly_paused") or c.get("mostly_undone") else ""
+    return (f"| {c['adapted']} | {c['paused']} | {c['undone']} | {c['probes']}/{c['actions']} | "
+            f"{c['final_lr_scale']:.3g}{flag}")
+
+
 def write_report(out: str | Path, entries: list[dict[str, Any]], results: dict[str, Any],
                  best: dict[str, dict[str, Any]], metric: str, swept: list[str],
                  heatmap: tuple[str, str] | None = None, command: str = "") -> Path:
@@ -144,17 +155,21 @@ def write_report(out: str | Path, entries: list[dict[str, Any]], results: dict[s
           f"trial(s); cells: {results['cells']['done']} of {results['cells']['total']} done, "
           f"{results['cells']['failed']} failed.", ""]
     md += ["## Per stream and method (mean ± std over trials)", ""]
-    head = "| method | setting | MAE mm | RMSE mm | iMAE 1/km | iRMSE 1/km | ms median | ms p95 |"
+    head = ("| method | setting | MAE mm | RMSE mm | iMAE 1/km | iRMSE 1/km | ms median | ms p95 "
+            "| adapted | paused | undone | probes/act | lr× |")
     for r in results["results"]:
-        md += [f"### {r['data']} — {setting_label(r['setting'])} ({r['frames']} frames)", "", head,
-               "|---|---|---|---|---|---|---|---|"]
+        md += [f"### {r['data']} — {setting_label(r['setting'])} ({r['frames']} frames × trials)", "", head,
+               "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for name, e in r["methods"].items():
             eff = next((x["effective"] for x in entries if x["data"] == r["data"] and x["method"] == name
                         and x["setting"] == r["setting"]), {})
             md.append(f"| {name} | {setting_label(eff)} | {_ms(e, 'mae_mm')} | {_ms(e, 'rmse_mm')} | "
                       f"{_ms(e, 'imae_1km')} | {_ms(e, 'irmse_1km')} | {e['latency_ms']['median']:.1f} | "
-                      f"{e['latency_ms']['p95']:.1f} |")
+                      f"{e['latency_ms']['p95']:.1f} {_safety(e)} |")
         md.append("")
+    md += ["adapted / paused / undone: frames of all trials that kept their update, that the monitor paused, that "
+           "the guard undid; probes/act: monitor probe frames / actions; lr×: the learning-rate scale the trials "
+           "ended at. A row marked *mostly not adapted* reads as close to `none`, not as the method adapting.", ""]
     md += [f"## Best setting per method (lowest {METRIC_LABEL.get(metric, metric)}, mean over all streams)", ""]
     for method, b in best.items():
         md.append(f"- {method}: {setting_label(b['setting'])} → {b['value']:.2f} ({b['latency_ms']:.1f} ms)")

@@ -57,12 +57,18 @@ def test_a_2x2x2_grid_gives_the_figures_of_the_equivalent_replays(tiny_bundle, r
             for metric in METRICS:  # exactly: the same replay function, seeds and thread count
                 assert r["methods"][name][metric] == e[metric], (lr, name, metric)
             assert r["methods"][name]["guard"] == e["guard"]
+            assert r["methods"][name]["safety"] == e["safety"]  # what the guard and monitor did, cell = replay
             assert r["methods"][name]["latency_ms"]["median"] > 0
     # the learning rate reached the cells: the two settings differ
     assert by_lr[1e-4]["methods"]["lz-lsm"]["mae_mm"] != by_lr[3e-3]["methods"]["lz-lsm"]["mae_mm"]
     assert set(res["best"]) == {"lz-lsm", "proxytta-fast"}
     for name in ("report.md", "results.json", "mae_over_frames.png", "accuracy_vs_latency.png"):
         assert (tmp_path / "sw" / name).stat().st_size > 0, name
+    # every report row says how much of the stream the method adapted, paused and undid
+    report = (tmp_path / "sw" / "report.md").read_text()
+    assert "| adapted | paused | undone | probes/act | lr× |" in report
+    c = by_lr[1e-4]["methods"]["lz-lsm"]["safety"]
+    assert f"| {c['adapted']} | {c['paused']} | {c['undone']} | {c['probes']}/{c['actions']} |" in report
     # a re-run with one more method computes only that method's cells
     res2 = _sweep(capsys, tiny_bundle, tmp_path / "sw", "--data", TINY_STREAM, "--methods",
                   "none,lz-lsm,proxytta-fast", "--lr", "1e-4,3e-3", "--trials", "2")
