@@ -8,10 +8,10 @@ import sys
 
 # (name, module, one-line help). The module defines `add_arguments(parser)` and `run(args) -> int`.
 COMMANDS: list[tuple[str, str, str]] = [
-    ("data", "proxytta_edge.adapters.commands", "inspect a source: `data info URI`, `data preview URI --out FILE.png`"),
+    ("data", "proxytta_edge.adapters.cmd_data", "inspect a source: `data info URI`, `data preview URI --out FILE.png`"),
     ("train", "proxytta_edge.export.cmd_train", "train a model on the source domain: stages 0 (pretrain), a (adaptation layer), b (proxy heads)"),
     ("sensitivity", "proxytta_edge.export.cmd_sensitivity", "the (I,z) / (I0,z) / (I,z0) sensitivity study of a model on a source"),
-    ("export", "proxytta_edge.export.commands", "write a bundle (ONNX graphs with gradient graphs) for one input size"),
+    ("export", "proxytta_edge.export.cmd_export", "write a bundle (ONNX graphs with gradient graphs) for one input size"),
     ("verify", "proxytta_edge.edge_runtime.cmd_verify", "check a bundle: onnx.checker, parity with torch, finite differences"),
     ("info", "proxytta_edge.edge_runtime.cmd_info", "show a bundle: graphs, sizes, inputs/outputs by role, presets, figures"),
     ("replay", "proxytta_edge.cmd_replay", "evaluate adaptation methods on a recorded stream (the main command)"),
