@@ -194,6 +194,38 @@ def monitor_faithfulness(rows: list[dict[str, Any]], name: str) -> dict[str, Any
     return out
 
 
+@dataclass
+class Evaluation:
+    """What `replay` reports: the clean stream's run, one run per corruption, and their robustness table (None
+    without corruptions)."""
+    clean: ReplayResult
+    corrupted: dict[str, ReplayResult]
+    robustness: dict[str, Any] | None
+
+
+def evaluate(uri: str, methods: list[MethodSpec], factory: BackendFactory, *, corruptions: list[str] = (),
+             corrupt_sparse: bool = False, on_clean_frame: Callable[[int, int, Any, dict[str, FrameResult]], None]
+             | None = None, on_run: Callable[[ReplayResult], None] | None = None,
+             **replay_options: Any) -> Evaluation:
+    """The clean stream, then each corruption (`NAME:SEVERITY`), every method over each, and the RoboDepth-style
+    robustness of the methods across them. `on_clean_frame` sees the clean run's frames only (a viewer); `on_run`
+    each run as it ends (its table printed while the next one runs); `replay_options` are replay's (trials,
+    height, width, profile, progress, max_frames)."""
+    def one(corruption: str | None, on_frame: Callable[..., None] | None = None) -> ReplayResult:
+        result = replay(uri, methods, factory, corruption=corruption, corrupt_sparse=corrupt_sparse,
+                        on_frame=on_frame, **replay_options)
+        if on_run is not None:
+            on_run(result)
+        return result
+
+    clean = one(None, on_clean_frame)
+    shifted = {c: one(c) for c in corruptions}
+    rob = robustness(clean.methods, {c: r.methods for c, r in shifted.items()}) if shifted else None
+    if rob:
+        rob["sparse"] = "re-sampled on the corrupted image" if corrupt_sparse else "the clean frame's"
+    return Evaluation(clean, shifted, rob)
+
+
 def robustness(clean: dict[str, Any], corrupted: dict[str, dict[str, Any]], reference: str = "none",
                metric: str = "mae_mm") -> dict[str, Any]:
     """RoboDepth-style robustness per method, from the clean run's `methods` and one `methods` per corruption:

@@ -54,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
     from proxytta_edge.edge_runtime.baselines import BASELINE_METHODS, BaselineBackend
     from proxytta_edge.edge_runtime.bundle import load_bundle, require_verified
     from proxytta_edge.edge_runtime.presets import load_presets
-    from proxytta_edge.edge_runtime.replay import format_robustness, format_table, replay, robustness
+    from proxytta_edge.edge_runtime.replay import evaluate, format_robustness, format_table
     from proxytta_edge.edge_runtime.report import write_report
     from proxytta_edge.edge_runtime.viewer import open_viewer
 
@@ -93,29 +93,20 @@ def run(args: argparse.Namespace) -> int:
 
     viewer = open_viewer(args.rerun, m["profile"])
 
-    def run_one(corruption: str | None, on_frame=None):
-        return replay(args.data, methods, factory, trials=args.trials, height=m["input"]["height"],
-                      width=m["input"]["width"], profile=m["profile"], progress=not args.quiet,
-                      max_frames=args.frames, corruption=corruption, corrupt_sparse=args.corrupt_sparse,
-                      on_frame=on_frame)
-
     def log_first_trial(trial: int, k: int, frame, results) -> None:  # the viewer sees the clean stream's first trial
         if trial == 0:
             viewer.log(k, frame, results)
 
     try:
-        result = run_one(None, log_first_trial if viewer is not None else None)
+        ev = evaluate(args.data, methods, factory, corruptions=corruptions, corrupt_sparse=args.corrupt_sparse,
+                      on_clean_frame=log_first_trial if viewer is not None else None,
+                      on_run=lambda r: print(format_table(r)), trials=args.trials, height=m["input"]["height"],
+                      width=m["input"]["width"], profile=m["profile"], progress=not args.quiet,
+                      max_frames=args.frames)
     finally:
         if viewer is not None:
             viewer.close()
-    print(format_table(result))
-    shifted = {}
-    for c in corruptions:
-        shifted[c] = run_one(c)
-        print(format_table(shifted[c]))
-    rob = robustness(result.methods, {c: r.methods for c, r in shifted.items()}) if shifted else None
-    if rob:
-        rob["sparse"] = "re-sampled on the corrupted image" if args.corrupt_sparse else "the clean frame's"
+    result, shifted, rob = ev.clean, ev.corrupted, ev.robustness
     if rob:
         print(format_robustness(rob))
     if args.report:
