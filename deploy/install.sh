@@ -47,7 +47,7 @@ if ! "$VENV/bin/python" -c 'import torch' 2>/dev/null; then
     # shellcheck disable=SC2086  # TORCH_SPEC is a list of pip arguments
     "$VENV/bin/python" -m pip install --quiet $TORCH_SPEC
 fi
-# the device install (pyproject's [device]: runtime, OAK, serial sensors, verify), without the exporter stack
+# the device install (pyproject's [device]: runtime, OAK, serial sensors, verify, ROS bag recording), without the exporter stack
 "$VENV/bin/python" -m pip install --quiet --upgrade "$SRC[device]"
 "$VENV/bin/proxytta" --help >/dev/null || die "the installed proxytta command does not start"
 say "kit installed in $VENV"
