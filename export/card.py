@@ -95,12 +95,21 @@ def _image_gap(res: dict[str, Any]) -> float:
     return s["(I0,z)"]["mae_mm"] / s["(I,z)"]["mae_mm"] - 1.0
 
 
+LOSS_NAMES = {"l1l2": "L1 + L2", "l1": "L1"}
 # the targets: data set → (least gain over nearest fill, least null-image gap); None = not asked
 TARGET_GOALS = {"source_val": (None, 0.10), "TUM fr1/desk": (0.30, 0.10), "TUM fr1/rpy (late)": (0.30, 0.10),
                 "NYU v2 (3 test frames)": (0.25, None)}
 # a network with a pretrained image encoder must use its image on the real targets, and carry it there
 PRESET_GOALS = {"mobilenet-dc": {"source_val": (None, 0.10), "TUM fr1/desk": (0.25, 0.10),
                                  "TUM fr1/rpy (late)": (0.10, 0.10), "NYU v2 (3 test frames)": (0.25, None)}}
+
+
+def _augmentation(pre: dict[str, Any]) -> str:
+    if pre.get("augment"):
+        return "augmentation on (photometric; sparse density 0.05–1 % per sample, harris / uniform / lines / holes)"
+    if pre.get("photometric"):
+        return "photometric augmentation (the sparse input as stored)"
+    return "augmentation off"
 
 
 def write_card(out_dir: Path, command: str, summary: dict[str, Any], figures: dict[str, Any],
@@ -116,8 +125,8 @@ def write_card(out_dir: Path, command: str, summary: dict[str, Any], figures: di
              f"other work, 1 training thread). Stage 0 {pre['stage0']['epochs']}×{pre['stage0']['steps_per_epoch']} steps, "
              f"stage a {pre['stage_a']['epochs']}×{pre['stage_a']['steps_per_epoch']}, "
              f"stage b {pre['stage_b']['epochs']}×{pre['stage_b']['steps_per_epoch']}, batch {pre['batch']}, "
-             f"crops {pre['crop']}, augmentation {'on' if pre.get('augment') else 'off'}"
-             f"{' (photometric; sparse density 0.05–1 % per sample, harris / uniform / lines / holes)' if pre.get('augment') else ''}"
+             f"crops {pre['crop']}, stage 0 loss {LOSS_NAMES[pre.get('loss', 'l1l2')]}, "
+             f"{_augmentation(pre)}"
              f"{'; colour misaligned up to %g px against depth, a third motion-blurred' % pre['misalign'] if pre.get('misalign') else ''}"
              f"; m_φ initialised {'as the identity' if pre.get('adapter_init') == 'identity' else 'Kaiming (the official code)'} before stage a.",
              ""]

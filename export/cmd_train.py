@@ -12,10 +12,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "augmentation), camera (guided, warm-started from models/default), camera-reg (camera on "
                    "registered 7-Scenes colour), camera-reg-cont (models/camera trained on, on registered colour, "
                    "m_φ from the identity), camera-reg-robust (camera-reg-cont with colour misaligned and blurred "
-                   "per sample), smoke (the guided recipe in minutes), msgchn, sim2real (synthetic only) or tiny "
-                   "(seconds)")
+                   "per sample), mobilenet-dc (the ImageNet-pretrained MobileNetV2 encoder, fine-tuned; needs the weights "
+                   "folder, docs/PRETRAINED.md), smoke (the guided recipe in minutes), msgchn, sim2real (synthetic "
+                   "only) or tiny (seconds)")
     p.add_argument("--out", required=True, help="model folder to write (weights, config, card, log, checkpoints)")
-    p.add_argument("--arch", default=None, help="the network to train: edgedc, msgchn or package.module:Class "
+    p.add_argument("--arch", default=None, help="the network to train: edgedc, msgchn, mobilenet-dc or package.module:Class "
                    "(default: the preset's); its config.json records it")
     p.add_argument("--seed", type=int, default=None, help="override the preset's seed")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")

@@ -46,12 +46,17 @@ def loss_proxy(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
     return (2.0 - 2.0 * F.cosine_similarity(p, q, dim=-1, eps=1e-6)).mean()
 
 
-def supervised_loss(depth: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
-    """L1 + L2 on valid ground truth (the backbones' own supervised loss)."""
+SUPERVISED_LOSSES = ("l1l2", "l1")
+
+
+def supervised_loss(depth: torch.Tensor, gt: torch.Tensor, kind: str = "l1l2") -> torch.Tensor:
+    """L1 + L2 on valid ground truth (the backbones' own supervised loss), or L1 alone (MAE, what is evaluated;
+    L2 lets the few far, large errors dominate)."""
     v = (gt > 0).to(depth.dtype)
     n = v.sum().clamp_min(1.0)
     err = (depth - gt) * v
-    return err.abs().sum() / n + err.pow(2).sum() / n
+    l1 = err.abs().sum() / n
+    return l1 if kind == "l1" else l1 + err.pow(2).sum() / n
 
 
 def combine(lz: torch.Tensor, lsm: torch.Tensor, lproxy: torch.Tensor, w_z: torch.Tensor | float,

@@ -22,6 +22,7 @@ from .pretrained import MobileNetV2Body, load_body, mobilenet_v2_layout
 
 ENCODERS = {"mobilenet_v2_imagenet": 32, "deeplabv3_mobilenet_v2_coco_voc": 16}  # weights folder: output stride
 DEFAULT_ENCODER = "mobilenet_v2_imagenet"
+OUTPUTS = ("logit", "log")  # how the decoder's residual corrects the densified prior
 # what a model card names as the encoder's starting point (from the folders' ATTRIBUTION.txt)
 SOURCES = {
     "mobilenet_v2_imagenet": "MobileNetV2 1.0 (Sandler et al. 2018) trained on ImageNet-1k classification; "
@@ -62,6 +63,21 @@ class MobileNetDC(EdgeDC):
         self.img = PyramidImageBranch(cfg.width, ENCODERS[self.encoder_name])
         self.mean.fill_(INPUT_SCALE)  # EdgeDC.encode normalises with these: the pretrained encoder's input
         self.std.fill_(INPUT_SCALE)
+        # the residual starts at zero, so training starts from the densified prior (a random output conv starts
+        # 6-7x worse than it, and the first hundreds of steps only undo that)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+        self.output = str(cfg.extra.get("output", "logit"))
+        if self.output not in OUTPUTS:
+            raise ValueError(f"extra.output '{self.output}' is not one of {', '.join(OUTPUTS)}")
+
+    def correct_prior(self, residual: torch.Tensor, z_in: torch.Tensor) -> torch.Tensor:
+        """"logit": EdgeDC's bounded correction; "log": prior · exp(residual), a relative correction whose step
+        means the same at 0.5 m and at 5 m, clamped to the profile's range."""
+        if self.output == "logit":
+            return super().correct_prior(residual, z_in)
+        p = self.profile
+        return (z_in[:, 2:3] * p.max_depth * torch.exp(residual)).clamp(p.min_depth, p.max_depth)
 
     def load_pretrained(self) -> None:
         """The encoder's weights from the pretrained weights folder (training's start; never at load time)."""

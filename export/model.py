@@ -174,17 +174,19 @@ class EdgeDC(ContractNet):
         u8 = self.dec8(torch.cat([self.up8(c16), f8], 1))
         u4 = self.dec4(torch.cat([self.up4(u8), f4], 1))
         u2 = self.dec2(torch.cat([self.up2(u4), feats.d2], 1))
-        residual = self.out(torch.cat([self.up1(u2), feats.z_in], 1))
-        # the network corrects the pyramid-filled prior in logit space, so the output stays inside the range
-        p = self.profile
-        prior = (feats.z_in[:, 2:3] * p.max_depth - p.min_depth) / (p.max_depth - p.min_depth)
-        prior = prior.clamp(1e-4, 1 - 1e-4)
-        depth = p.min_depth + (p.max_depth - p.min_depth) * torch.sigmoid(torch.logit(prior) + residual)
+        depth = self.correct_prior(self.out(torch.cat([self.up1(u2), feats.z_in], 1)), feats.z_in)
         if self.cfg.propagation > 0:
             depth = self._propagate(depth, self.affinity(self.guide(a)), feats.z_in)
         return depth, f8
 
     # -- helpers -------------------------------------------------------------------------------------------
+    def correct_prior(self, residual: torch.Tensor, z_in: torch.Tensor) -> torch.Tensor:
+        """The output: the pyramid-filled prior corrected in logit space, so it stays inside the profile's range."""
+        p = self.profile
+        prior = (z_in[:, 2:3] * p.max_depth - p.min_depth) / (p.max_depth - p.min_depth)
+        prior = prior.clamp(1e-4, 1 - 1e-4)
+        return p.min_depth + (p.max_depth - p.min_depth) * torch.sigmoid(torch.logit(prior) + residual)
+
     def _fuse(self, a: torch.Tensor, feats: Encoded) -> tuple[torch.Tensor, torch.Tensor]:
         f4 = self.fuse4(torch.cat([a, feats.d4], 1))
         f8 = self.mix8(torch.cat([self.fuse8(f4), feats.d8], 1))

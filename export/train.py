@@ -20,7 +20,7 @@ from proxytta_edge.edge_runtime.layer import init_identity
 from proxytta_edge.edge_runtime.statefile import load_optimizer_tensors, load_state, optimizer_tensors, save_state
 
 from .archs import build_network
-from .losses import loss_proxy, supervised_loss
+from .losses import SUPERVISED_LOSSES, loss_proxy, supervised_loss
 from .model import ContractNet, ModelConfig, save_model, to_tensors
 from .proxy import ProxyHeads
 from .train_augment import SparseAugment, misregister, photometric
@@ -51,6 +51,7 @@ class TrainPreset:
     model: dict[str, Any] = field(default_factory=dict)
     seed: int = 0
     augment: bool = False  # photometric + per-sample sparse density/pattern augmentation (SparseAugment)
+    photometric: bool = False  # photometric augmentation alone (train_augment.photometric), sparse input as stored
     init: str | None = None  # a model folder (relative to the repository) whose matching weights start stage 0
     misalign: float = 0.0  # > 0: colour shifted up to this many px against depth, sometimes blurred (misregister)
     # how m_φ starts stage a: "kaiming" (the official code: a random conv, which stage a's 150 steps never fully
@@ -59,6 +60,7 @@ class TrainPreset:
     # > 0: the network starts from pretrained weights (its `load_pretrained`, from the shared weights folder) and
     # stage 0 fine-tunes those layers (its `pretrained_parameters`) at this learning rate, the rest at stage0.lr
     pretrained_lr: float = 0.0
+    loss: str = "l1l2"  # stage 0's supervised loss (losses.SUPERVISED_LOSSES)
 
 
 # the real target streams (tum_fr1_rpy_late, tum_fr1_desk, NYU) are never trained on
@@ -124,18 +126,21 @@ PRESETS: dict[str, TrainPreset] = {
 }
 
 
-# MobileNet-DC (export/mobilenet_dc.py): the ImageNet MobileNetV2 encoder fine-tuned at a fifth of the new layers'
-# learning rate, m_φ from the identity. Registered 7-Scenes colour (two harris samplings of each frame), synthetic
-# scenes and the RealSense frame, sparse input as the evaluation samples it (harris 0.5 %, up to 30 % of the points
-# dropped), no photometric or sparse-pattern augmentation: with them (densities down to 0.05 %, lines, holes) the
-# network leaned on the kitchen's appearance and its MAE on NYU reached 2.5× nearest fill half-way through stage 0
+# MobileNet-DC (export/mobilenet_dc.py): the ImageNet MobileNetV2 encoder fine-tuned at a twentieth of the new
+# layers' learning rate (so its ImageNet features are kept, not replaced by the kitchen's appearance), m_φ from the
+# identity. Registered 7-Scenes colour (two harris samplings of each frame), synthetic scenes and the RealSense
+# frame, sparse input as the evaluation samples it (harris 0.5 %, up to 30 % of the points dropped). The colour
+# image is augmented as real rigs deliver it (photometric changes, shifted up to 2 px against depth, a third
+# motion-blurred), the output is the prior times exp(residual) and the loss L1: what the real streams preferred in
+# docs/PRETRAINED.md's recipe table (the L1 + L2 loss on the bounded logit output learned the kitchen's appearance
+# and reached 1.7x nearest fill on NYU)
 _MDC_7S = "7scenes:{real}/sevenscenes_redkitchen?frames=0:450&register=1&size=240x320&sparse=harris"
 PRESETS["mobilenet-dc"] = TrainPreset(
     "mobilenet-dc", train=["synthetic:indoor?frames=400&seed=1&size=240x320&sparse=harris", _MDC_7S,
                            _MDC_7S + "&trial=1", "graspnet:{real}/realsense_d435?size=240x320&sparse=harris"],
-    val=registered(SOURCE_VAL), batch=8, stage0=StageConfig(5, 220, 1e-3), stage_a=StageConfig(1, 60, 5e-4),
-    stage_b=StageConfig(1, 100, 1e-3), model={"arch": "mobilenet-dc", "width": 32}, augment=False,
-    adapter_init="identity", pretrained_lr=2e-4)
+    val=registered(SOURCE_VAL), batch=8, stage0=StageConfig(6, 250, 1e-3), stage_a=StageConfig(1, 60, 5e-4),
+    stage_b=StageConfig(1, 100, 1e-3), model={"arch": "mobilenet-dc", "width": 32, "extra": {"output": "log"}},
+    loss="l1", photometric=True, misalign=2.0, adapter_init="identity", pretrained_lr=5e-5)
 # the camera recipe on registered 7-Scenes colour: does an image aligned with its depth teach the network to use it?
 PRESETS["camera-reg"] = replace(PRESETS["camera"], name="camera-reg", train=registered(SOURCE_TRAIN),
                                 val=registered(SOURCE_VAL))
@@ -272,10 +277,21 @@ class FrameBank:
         return rgb_t, sp_t, torch.as_tensor(np.ascontiguousarray(np.stack(gts)))[:, None]
 
 
-@torch.no_grad()
 def evaluate(model: ContractNet, bank: FrameBank, image: str = "real", sparse: str = "real") -> dict[str, float]:
-    """Mean metrics over the bank; image/sparse = "null" gives the sensitivity study's (I0, z) and (I, z0)."""
+    """Mean metrics over the bank; image/sparse = "null" gives the sensitivity study's (I0, z) and (I, z0).
+    Runs in eval mode and gives the model back in the mode it came in (validation between training epochs must
+    not leave BatchNorm frozen for the epochs after it)."""
+    was_training = {m: m.training for m in model.modules()}
     model.eval()
+    try:
+        return _evaluate(model, bank, image, sparse)
+    finally:
+        for m, mode in was_training.items():
+            m.training = mode
+
+
+@torch.no_grad()
+def _evaluate(model: ContractNet, bank: FrameBank, image: str, sparse: str) -> dict[str, float]:
     p = model.profile
     rows = []
     for rgb, sp, gt in zip(bank.rgb, bank.sparse, bank.gt):
@@ -363,6 +379,8 @@ def train(preset: TrainPreset, out: str | Path, progress: bool = True) -> dict[s
     """Run stages 0, a, b; write the model folder; return the figures for the model card."""
     if preset.adapter_init not in ADAPTER_INITS:  # before an hour of stage 0, not after it
         raise KitError(f"preset {preset.name}: adapter_init '{preset.adapter_init}' is not one of {ADAPTER_INITS}")
+    if preset.loss not in SUPERVISED_LOSSES:
+        raise KitError(f"preset {preset.name}: loss '{preset.loss}' is not one of {SUPERVISED_LOSSES}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(preset.seed)
@@ -386,17 +404,17 @@ def train(preset: TrainPreset, out: str | Path, progress: bool = True) -> dict[s
         if not hasattr(model, "load_pretrained"):
             raise KitError(f"preset {preset.name}: arch '{model.cfg.arch}' has no pretrained layers to load")
         model.load_pretrained()  # a resumed stage loads its checkpoint over them
-    rng = np.random.default_rng(preset.seed)
-
     sparse_aug = SparseAugment() if preset.augment else None
-    gen = torch.Generator().manual_seed(preset.seed)
 
-    def supervised_step(_: int) -> torch.Tensor:
-        rgb, sp, gt = train_bank.batch(rng, preset.batch, preset.crop, sparse_aug=sparse_aug,
-                                       misalign=preset.misalign)
-        if preset.augment:
-            rgb = photometric(rgb, gen)
-        return supervised_loss(model(rgb, sp), gt)
+    def supervised_step(stage: int) -> Callable[[int], torch.Tensor]:
+        def step(i: int) -> torch.Tensor:
+            rng, gen = step_random(preset.seed, stage, i)
+            rgb, sp, gt = train_bank.batch(rng, preset.batch, preset.crop, sparse_aug=sparse_aug,
+                                           misalign=preset.misalign)
+            if preset.augment or preset.photometric:
+                rgb = photometric(rgb, gen)
+            return supervised_loss(model(rgb, sp), gt, preset.loss)
+        return step
 
     def validate() -> dict[str, float]:
         """Validation MAE/RMSE, and the MAE with the null image: the gap says how much the image is used."""
@@ -409,7 +427,8 @@ def train(preset: TrainPreset, out: str | Path, progress: bool = True) -> dict[s
     model.adapter = torch.nn.Identity()
     model.train()
     backbone = stage0_parameters(model, preset)
-    Stage("0", out, preset.stage0, log).run({"model": model}, backbone, supervised_step, validate, preset.seed)
+    Stage("0", out, preset.stage0, log).run({"model": model}, backbone, supervised_step(0), validate,
+                                           preset.seed)
     model.adapter = real_adapter
     if preset.adapter_init == "identity":
         init_identity(model.adapter)  # stage a starts at stage 0's accuracy (a resumed stage a loads over this)
@@ -419,7 +438,7 @@ def train(preset: TrainPreset, out: str | Path, progress: bool = True) -> dict[s
     model.requires_grad_(False)
     model.adapter.requires_grad_(True)
     model.adapter.train()
-    Stage("a", out, preset.stage_a, log).run({"model": model}, list(model.adapter.parameters()), supervised_step,
+    Stage("a", out, preset.stage_a, log).run({"model": model}, list(model.adapter.parameters()), supervised_step(1),
                                              validate, preset.seed)
     model.requires_grad_(False)
     model.eval()
@@ -438,8 +457,8 @@ def train(preset: TrainPreset, out: str | Path, progress: bool = True) -> dict[s
         if k > 0:
             heads.update_target()  # the EMA follows the previous optimiser step
         heads.train()
-        rgb, sp, _gt = train_bank.batch(rng, preset.batch, preset.crop, sparse_aug=sparse_aug,
-                                       misalign=preset.misalign)
+        rgb, sp, _gt = train_bank.batch(step_random(preset.seed, 2, i)[0], preset.batch, preset.crop,
+                                        sparse_aug=sparse_aug, misalign=preset.misalign)
         with torch.no_grad():
             f = model.encode(rgb, sp)
             e = model.proxy_feature(model.adapt(f.image), f)
@@ -465,6 +484,13 @@ def train(preset: TrainPreset, out: str | Path, progress: bool = True) -> dict[s
                "wall_seconds_this_run": round(time.time() - t_start, 1)}
     save_model(model, heads, out, {"train_summary.json": json.dumps(figures, indent=2)})
     return figures
+
+
+def step_random(seed: int, stage: int, step: int) -> tuple[np.random.Generator, torch.Generator]:
+    """The random streams of one training step, a function of (seed, stage, step) alone: a resumed stage draws the
+    batches the uninterrupted run would have drawn, never its first epoch's again."""
+    rng = np.random.default_rng([seed, stage, step])
+    return rng, torch.Generator().manual_seed(int(rng.integers(2**62)))
 
 
 def _read_log(path: Path) -> list[dict]:

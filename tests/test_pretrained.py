@@ -1,5 +1,6 @@
 """The pretrained-weights loader against each published network's own output, and the mobilenet-dc network."""
 import json
+import math
 import shutil
 
 import numpy as np
@@ -83,14 +84,29 @@ def test_missing_or_broken_folder_is_a_clear_error(tmp_path, monkeypatch):
 
 
 # -- mobilenet-dc -----------------------------------------------------------------------------------------------
-def _tiny_net(seed: int = 0):
+def _tiny_net(seed: int = 0, output: str = "logit"):
     from proxytta_edge.export.archs import build_network
     from proxytta_edge.export.model import ModelConfig
     from proxytta_edge.export.proxy import ProxyHeads
 
     torch.manual_seed(seed)
-    model = build_network(ModelConfig(arch="mobilenet-dc", width=8, proxy_hidden=32, proxy_out=32))
+    model = build_network(ModelConfig(arch="mobilenet-dc", width=8, proxy_hidden=32, proxy_out=32,
+                                      extra={"output": output}))
+    assert float(model.out.weight.abs().sum()) == 0.0  # training starts from the densified prior
+    torch.nn.init.normal_(model.out.weight, std=0.05)  # as trained weights: the gradient reaches m_φ
     return model.eval(), ProxyHeads(model.proxy_channels, 32, 32).eval()
+
+
+def test_log_output_is_the_prior_times_exp_of_the_residual():
+    model, _ = _tiny_net(output="log")
+    p = model.profile
+    z_in = torch.zeros(1, 3, 4, 4)
+    z_in[:, 2] = 2.0 / p.max_depth  # a prior of 2 m
+    residual = torch.tensor([0.0, 0.5, -0.5, 3.0]).view(1, 1, 1, 4).expand(1, 1, 4, 4)
+    out = model.correct_prior(residual, z_in)[0, 0, 0]
+    torch.testing.assert_close(out, torch.tensor([2.0, 2.0 * math.exp(0.5), 2.0 * math.exp(-0.5), p.max_depth]))
+    with pytest.raises(KitError, match="extra.output .linear. is not one of logit, log"):
+        _tiny_net(output="linear")
 
 
 def test_encoder_loads_the_pretrained_body_and_its_own_learning_rate():
@@ -125,7 +141,8 @@ def test_the_image_reaches_decode_only_through_the_adaptation_layer():
         assert torch.equal(a, b)
 
 
-def test_tiny_mobilenet_dc_exports_and_verifies(tmp_path):
+@pytest.mark.parametrize("output", ["logit", "log"])
+def test_tiny_mobilenet_dc_exports_and_verifies(tmp_path, output):
     """The frozen encoder (depthwise convs, asymmetric pads at these odd strides) runs forward in encode only;
     the gradient graphs hold none of it; `proxytta verify`'s checks (run by the export on the written bundle):
     every graph matches torch, the gradient its finite differences."""
@@ -134,7 +151,7 @@ def test_tiny_mobilenet_dc_exports_and_verifies(tmp_path):
     from proxytta_edge.export.bundle_writer import export_bundle
     from tests.conftest import TINY_SIZE, TINY_STREAM
 
-    model, heads = _tiny_net()
+    model, heads = _tiny_net(output=output)
     out = tmp_path / "bundle"
     result = export_bundle(model, heads, *TINY_SIZE, out, variants=("fast",), parity_uri=TINY_STREAM,
                            parity_frames=1, progress=False)

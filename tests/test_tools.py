@@ -105,3 +105,18 @@ def test_bench_figure_draws_the_bench_json(tool, tmp_path, capsys):
     with pytest.raises(SystemExit):
         tool("bench_figure").main([str(src), "--out", str(out)])
     assert "not the JSON line of `proxytta bench --json`" in capsys.readouterr().err
+
+
+def test_recipe_probe_scores_a_short_run_against_nearest_fill(tool, capsys, tmp_path):
+    from proxytta_edge.export.model import load_model
+
+    target = "synthetic:indoor?frames=2&size=48x64&sparse=uniform:0.02&seed=5"
+    assert tool("recipe_probe").main(["--preset", "tiny", "--steps", "2", "--loss", "l1", "--photometric",
+                                      "--misalign", "1", "--targets", f"syn={target}",
+                                      "--save", str(tmp_path / "m")]) == 0
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
+    assert set(rows[0]["nearest_fill"]) == {"val0", "syn"}
+    assert [r["step"] for r in rows[1:]] == [1, 2]
+    assert all(r[k] > 0 for r in rows[1:] for k in ("val0", "val00", "syn", "syn0"))
+    model, _ = load_model(tmp_path / "m")
+    assert model.cfg.width == 8

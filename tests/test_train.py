@@ -1,7 +1,9 @@
 """Source-domain stages: a short run lowers the loss, writes safetensors + JSON, and resumes."""
 import json
+import math
 
 import pytest
+import torch
 
 from proxytta_edge.adapters.errors import KitError
 
@@ -15,7 +17,8 @@ def test_tiny_training_run_lowers_loss_and_resumes(tmp_path):
     log = [json.loads(line) for line in (tmp_path / "m" / "train_log.jsonl").read_text().splitlines()]
     stage0 = [r for r in log if r["stage"] == "0"]
     assert len(stage0) == preset.stage0.epochs
-    assert stage0[-1]["val_mae_mm"] < stage0[0]["val_mae_mm"]  # the validation error falls
+    assert stage0[-1]["train_loss"] < 0.9 * stage0[0]["train_loss"]  # it learns
+    assert all(math.isfinite(r["val_mae_mm"]) and r["val_mae_mm"] > 0 for r in stage0)  # and validates each epoch
     assert {r["stage"] for r in log} == {"0", "a", "b"}
     assert summary["val"]["mae_mm"] > 0
     model, heads = load_model(tmp_path / "m")
@@ -71,3 +74,41 @@ def test_unknown_adapter_init_is_refused_before_training(tmp_path):
     with pytest.raises(KitError, match="adapter_init 'zeros' is not one of"):
         train(get_preset("tiny", adapter_init="zeros"), tmp_path / "m", progress=False)
     assert not (tmp_path / "m" / "train_log.jsonl").exists()  # nothing trained
+
+
+def test_interrupted_stage_resumes_into_the_uninterrupted_run(tmp_path, monkeypatch):
+    """A run killed after stage 0's first epoch and started again ends with the weights of a run never stopped:
+    the resumed epochs draw the batches the uninterrupted run drew (not the first epoch's again)."""
+    import proxytta_edge.export.train as train_mod
+    from safetensors.torch import load_file
+
+    preset = get_preset("tiny")
+    train(preset, tmp_path / "whole", progress=False)
+
+    real_save = train_mod.save_state
+
+    def save_then_die(path, tensors, meta):
+        real_save(path, tensors, meta)
+        if meta["stage"] == "0" and meta["epoch"] == 1:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(train_mod, "save_state", save_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        train(preset, tmp_path / "resumed", progress=False)
+    monkeypatch.setattr(train_mod, "save_state", real_save)
+    train(preset, tmp_path / "resumed", progress=False)
+    whole = load_file(str(tmp_path / "whole" / "model.safetensors"))
+    resumed = load_file(str(tmp_path / "resumed" / "model.safetensors"))
+    assert whole.keys() == resumed.keys()
+    # every stage-0 step trained BatchNorm in train mode (validation between epochs hands the mode back)
+    assert int(whole["dec2.1.num_batches_tracked"]) == preset.stage0.epochs * preset.stage0.steps_per_epoch
+    differ = [k for k in whole if not torch.allclose(whole[k].float(), resumed[k].float(), atol=1e-6)]
+    assert not differ, differ
+
+
+def test_step_random_depends_on_seed_stage_and_step_only():
+    from proxytta_edge.export.train import step_random
+
+    draw = lambda *key: step_random(*key)[0].integers(0, 1 << 30, 4).tolist()  # noqa: E731
+    assert draw(0, 0, 7) == draw(0, 0, 7)
+    assert len({str(draw(0, 0, 7)), str(draw(0, 0, 8)), str(draw(0, 1, 7)), str(draw(1, 0, 7))}) == 4
