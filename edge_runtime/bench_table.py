@@ -65,7 +65,7 @@ def format_bench(r: dict[str, Any]) -> str:
         mae = (f"; MAE ref {par['mae_mm_reference']:.1f}, rt {par['mae_mm_runtime']:.1f} mm"
                if par["mae_mm_reference"] is not None else "")
         lines.append(f"parity at lr {par['lr']:g} ({par['method']}, {par['frames']} frames × {par['inner_iter']} "
-                     f"steps, monitor off): {par['tensors_moved']} tensors moved, up to {par['max_move']:.2e} from "
+                     f"steps, monitor and guard off): {par['tensors_moved']} tensors moved, up to {par['max_move']:.2e} from "
                      f"the source; {fig}{mae}")
     lines.append("stages, median ms per frame:")
     for key, e in results.items():

@@ -38,6 +38,7 @@ from proxytta_edge.adapters.errors import KitError
 from .bench import frame_flops, graph_feeds, matmul_peak_gflops, paired_share_of_peak, save_frames
 from .bundle import Bundle, load_bundle, require_verified, shared_thread_pool
 from .engine import Engine
+from .guard import GuardConfig
 from .methods import MethodSpec, methods_from_manifest
 from .metrics import depth_metrics
 from .monitor import MonitorConfig
@@ -184,11 +185,12 @@ def _row(opts: BenchOptions, bundle: Bundle, refs: References, spec: MethodSpec,
 
 
 def parity(opts: BenchOptions, bundle: Bundle, refs: References, spec: MethodSpec, frames: list) -> dict[str, Any]:
-    """Engine and eager reference adapt `spec` at `opts.parity_lr` (monitor off) on the same frames; their adapted
-    tensors compared: the largest engine − reference difference as a share of how far the reference moved that
-    tensor from the source (the worst tensor), beside the MAE of both."""
+    """Engine and eager reference adapt `spec` at `opts.parity_lr` on the same frames, the engine's monitor and
+    guard off (the reference has neither: at this rate the guard may rightly undo a frame the reference keeps);
+    their adapted tensors compared: the largest engine − reference difference as a share of how far the reference
+    moved that tensor from the source (the worst tensor), beside the MAE of both."""
     spec = replace(spec, lr=opts.parity_lr)
-    eng = Engine(bundle, spec, threads=opts.threads, monitor=MONITOR_OFF)
+    eng = Engine(bundle, spec, threads=opts.threads, monitor=MONITOR_OFF, guard=GuardConfig(enabled=False))
     source = {k: v.clone() for k, v in eng.weights_state().items()}
     ref = refs.sides(replace(spec), MODES[0], frames[0].rgb, frames[0].sparse)[0]["reference"]
     maes: dict[str, list[float]] = {"reference": [], "runtime": []}
