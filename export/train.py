@@ -407,14 +407,7 @@ def train(preset: TrainPreset, out: str | Path, progress: bool = True) -> dict[s
     sparse_aug = SparseAugment() if preset.augment else None
 
     def supervised_step(stage: int) -> Callable[[int], torch.Tensor]:
-        def step(i: int) -> torch.Tensor:
-            rng, gen = step_random(preset.seed, stage, i)
-            rgb, sp, gt = train_bank.batch(rng, preset.batch, preset.crop, sparse_aug=sparse_aug,
-                                           misalign=preset.misalign)
-            if preset.augment or preset.photometric:
-                rgb = photometric(rgb, gen)
-            return supervised_loss(model(rgb, sp), gt, preset.loss)
-        return step
+        return lambda i: supervised_step_loss(model, train_bank, preset, stage, i, sparse_aug)
 
     def validate() -> dict[str, float]:
         """Validation MAE/RMSE, and the MAE with the null image: the gap says how much the image is used."""
@@ -484,6 +477,17 @@ def train(preset: TrainPreset, out: str | Path, progress: bool = True) -> dict[s
                "wall_seconds_this_run": round(time.time() - t_start, 1)}
     save_model(model, heads, out, {"train_summary.json": json.dumps(figures, indent=2)})
     return figures
+
+
+def supervised_step_loss(model: ContractNet, bank: FrameBank, preset: TrainPreset, stage: int, step: int,
+                         sparse_aug: SparseAugment | None = None) -> torch.Tensor:
+    """One supervised step's loss: the step's batch (crops, flips, the preset's colour augmentation) through the
+    model, against the ground truth with the preset's loss."""
+    rng, gen = step_random(preset.seed, stage, step)
+    rgb, sp, gt = bank.batch(rng, preset.batch, preset.crop, sparse_aug=sparse_aug, misalign=preset.misalign)
+    if preset.augment or preset.photometric:
+        rgb = photometric(rgb, gen)
+    return supervised_loss(model(rgb, sp), gt, preset.loss)
 
 
 def step_random(seed: int, stage: int, step: int) -> tuple[np.random.Generator, torch.Generator]:

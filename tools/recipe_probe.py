@@ -22,10 +22,10 @@ import torch
 from proxytta_edge.edge_runtime.layer import init_identity
 from proxytta_edge.export.archs import build_network
 from proxytta_edge.export.card import TARGETS, baseline_metrics
-from proxytta_edge.export.losses import SUPERVISED_LOSSES, supervised_loss
+from proxytta_edge.export.losses import SUPERVISED_LOSSES
 from proxytta_edge.export.model import ModelConfig, save_model
-from proxytta_edge.export.train import FrameBank, evaluate, get_preset, stage0_parameters, step_random
-from proxytta_edge.export.train_augment import photometric
+from proxytta_edge.export.train import FrameBank, evaluate, get_preset, stage0_parameters, supervised_step_loss
+from proxytta_edge.export.train_augment import SparseAugment
 
 SHORT = {"TUM fr1/desk": "desk", "TUM fr1/rpy (late)": "rpy", "NYU v2 (3 test frames)": "nyu"}
 
@@ -57,7 +57,8 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
     pre = get_preset(a.preset, pretrained_lr=a.pretrained_lr, loss=a.loss, photometric=a.photometric,
-                     misalign=a.misalign)
+                     misalign=a.misalign, seed=a.seed)
+    sparse_aug = SparseAugment() if pre.augment else None  # as train() draws the preset's sparse input
     model_opts = dict(pre.model)
     if a.extra:
         model_opts["extra"] = {**model_opts.get("extra", {}), **json.loads(a.extra)}
@@ -83,11 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     t0, losses = time.time(), []
     model.train()
     for step in range(1, a.steps + 1):
-        rng, gen = step_random(a.seed, 0, step)
-        rgb, sp, gt = train.batch(rng, pre.batch, pre.crop, misalign=pre.misalign)
-        if pre.photometric:
-            rgb = photometric(rgb, gen)
-        loss = supervised_loss(model(rgb, sp), gt, pre.loss)
+        loss = supervised_step_loss(model, train, pre, 0, step, sparse_aug)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
