@@ -1,5 +1,7 @@
-"""Atomic file writes: a temporary file in the same folder, fsync, then rename, so a crash never leaves
-half a file under the real name.
+"""Atomic file writes (a temporary file in the same folder, fsync, then rename, so a crash never leaves
+half a file under the real name) and the kit's one durability code: `fsync_file`, `fsync_dir` and
+`make_durable` (one barrier for a batch of files) are what every writer of the kit calls; nothing else calls
+os.fsync.
 
 The temporary file is created with mode 0666 and the kernel applies the process umask, so the result has the
 permissions `open()` would give; the umask is never read or changed (changing it, even for a moment, races
@@ -7,10 +9,12 @@ with every other thread that creates files)."""
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import ctypes.util
 import os
 import secrets
 from pathlib import Path
-from typing import Iterator
+from typing import IO, Iterable, Iterator
 
 TEMP_SUFFIX = ".tmp"
 
@@ -38,8 +42,7 @@ def atomic_path(path: str | Path, durable: bool = True) -> Iterator[Path]:
     try:
         yield tmp
         if durable:
-            with open(tmp, "rb+") as fh:
-                os.fsync(fh.fileno())
+            fsync_file(tmp)
         os.replace(tmp, path)
         if durable:
             fsync_dir(path.parent)
@@ -63,7 +66,7 @@ def remove_stale_temps(path: str | Path) -> list[Path]:
     removed = []
     for tmp in path.parent.glob(f".{path.name}.*{TEMP_SUFFIX}"):
         pid = tmp.name[len(path.name) + 2:].split(".", 1)[0]
-        if pid.isdigit() and int(pid) != os.getpid() and _alive(int(pid)):
+        if pid.isdigit() and int(pid) != os.getpid() and pid_alive(int(pid)):
             continue
         with contextlib.suppress(OSError):
             tmp.unlink()
@@ -71,7 +74,8 @@ def remove_stale_temps(path: str | Path) -> list[Path]:
     return removed
 
 
-def _alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
+    """Whether a process of that id exists (a writer's leftovers are stale once it is gone)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -81,10 +85,55 @@ def _alive(pid: int) -> bool:
     return True
 
 
-def fsync_dir(folder: Path) -> None:
+def fsync_file(target: str | Path | IO) -> None:
+    """Make a file's data durable: a path (opened read-only for the call) or an open file object (flushed
+    first, e.g. an append-only log after each line)."""
+    if hasattr(target, "fileno"):
+        target.flush()
+        os.fsync(target.fileno())
+        return
+    fd = os.open(target, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def fsync_dir(folder: str | Path) -> None:
+    """Make a folder's entries (files created or renamed in it) durable."""
     with contextlib.suppress(OSError):  # not every filesystem lets a directory be fsynced
-        fd = os.open(folder, os.O_RDONLY)
+        fsync_file(folder)
+
+
+def _syncfs_call():
+    """libc's syncfs (Linux): one call makes every file of a filesystem durable; None where there is none."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        return libc.syncfs
+    except (OSError, AttributeError):
+        return None
+
+
+_SYNCFS = _syncfs_call()
+
+
+def make_durable(files: Iterable[str | Path], root: str | Path) -> int:
+    """One durability barrier for a batch of files written under `root`: syncfs of root's filesystem where
+    Linux has it (one call, however many files: on SD/eMMC storage an fsync per file eats a frame budget),
+    else an fsync per file and per folder that gained entries. Returns the number of sync calls made."""
+    if _SYNCFS is not None:
+        fd = os.open(root, os.O_RDONLY)
         try:
-            os.fsync(fd)
+            if _SYNCFS(fd) == 0:
+                return 1
         finally:
             os.close(fd)
+    calls, folders = 0, set()
+    for f in files:
+        fsync_file(f)
+        folders.add(Path(f).parent)
+        calls += 1
+    for d in folders:
+        fsync_dir(d)
+        calls += 1
+    return calls

@@ -19,8 +19,9 @@ dropped and named in "dropped_meta".
 
 Crash safety: the index is the commit point. A frame's files are written under their final names, then, for
 a batch of frames (every COMMIT_EVERY frames or COMMIT_EVERY_S seconds, and on close), one durability barrier
-(syncfs of the recording's filesystem on Linux, else an fsync per file) makes them durable, and only then are the
-batch's index lines appended, flushed and fsynced: about two syncs per batch instead of 6-8 per frame (on
+(`atomic.make_durable`: syncfs of the recording's filesystem on Linux, else an fsync per file) makes them
+durable, and only then are the batch's index lines appended, flushed and fsynced: about two syncs per batch
+instead of 6-8 per frame (on
 SD/eMMC storage those ate the frame budget). A crash loses at most the last uncommitted batch; the reader
 ignores a trailing partial line, any index line whose files are missing, and files no index line names.
 `RecordingWriter(..., background=True)` writes on its own thread from a bounded queue: when the disk falls
@@ -37,12 +38,9 @@ is cut off and numbering resumes after the last committed frame.
 """
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
 import io
 import json
 import logging
-import os
 import queue
 import re
 import threading
@@ -54,7 +52,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from .atomic import atomic_write_text, fsync_dir
+from .atomic import atomic_write_text, fsync_file, make_durable
 from .frame import Frame
 from .readers.common import check_query, read_depth, read_raw, read_rgb, require_dir
 from .source import RecordedSource, SourceError, SourceURI
@@ -124,18 +122,6 @@ def _from_json(value: Any) -> Any:
     return value
 
 
-def _syncfs_call():
-    """libc's syncfs (Linux): one call makes every file of a filesystem durable; None where there is none."""
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-        return libc.syncfs
-    except (OSError, AttributeError):
-        return None
-
-
-_SYNCFS = _syncfs_call()
-
-
 class RecordingWriter:
     """Write Frames into a `folder:` recording; use as a context manager (`with RecordingWriter(...) as w`).
 
@@ -169,7 +155,6 @@ class RecordingWriter:
         self._commit_every, self._commit_every_s = max(1, commit_every), commit_every_s
         self._pending: list[tuple[str, list[Path]]] = []  # (index line, files) stored but not yet committed
         self._last_commit = time.monotonic()
-        self._dirs: set[Path] = set()
         self._write_header()
         self._index = open(index, "a", encoding="utf-8")
         self._block = block
@@ -239,7 +224,6 @@ class RecordingWriter:
         with open(target, "wb") as fh:  # under its final name: only the index line makes it part of the recording
             fh.write(data)
         files.append(target)
-        self._dirs.add(target.parent)
         return rel
 
     def _store(self, frame: Frame) -> None:
@@ -280,34 +264,12 @@ class RecordingWriter:
         self._last_commit = time.monotonic()
         if not self._pending:
             return
-        self._sync([f for _, files in self._pending for f in files])
+        self.syncs += make_durable([f for _, files in self._pending for f in files], self.path)
         self._index.write("".join(line + "\n" for line, _ in self._pending))
-        self._index.flush()
-        os.fsync(self._index.fileno())
+        fsync_file(self._index)
         self.syncs += 1
         self.committed += len(self._pending)
         self._pending = []
-
-    def _sync(self, files: list[Path]) -> None:
-        if _SYNCFS is not None:
-            fd = os.open(self.path, os.O_RDONLY)
-            try:
-                if _SYNCFS(fd) == 0:
-                    self.syncs += 1
-                    return
-            finally:
-                os.close(fd)
-        for f in files:  # no syncfs: each file, then the folders that gained entries
-            fd = os.open(f, os.O_RDONLY)
-            try:
-                os.fsync(fd)
-            finally:
-                os.close(fd)
-            self.syncs += 1
-        for d in self._dirs:
-            fsync_dir(d)
-            self.syncs += 1
-        self._dirs = set()
 
     def _put_array(self, key: str, n: int, val: np.ndarray, files: list[Path]) -> tuple[dict[str, str], int]:
         folder = f"extra/{key}"
@@ -376,7 +338,7 @@ def _resume_index(folder: Path) -> tuple[int, str]:
     if len(complete) < len(data):
         with open(index, "r+b") as fh:
             fh.truncate(len(complete))
-            os.fsync(fh.fileno())
+            fsync_file(fh)
     last = -1
     for num, raw in enumerate(complete.split(b"\n")[:-1], 1):
         try:

@@ -82,6 +82,16 @@ class SourceURI:
         except ValueError:
             raise SourceError(f"{self.raw}: query parameter '{key}' must be a number, got '{self.query[key]}'") from None
 
+    def flag(self, key: str, default: bool | None = None) -> bool | None:
+        """A yes/no key: 1, true, yes or 0, false, no (any case)."""
+        if key not in self.query:
+            return default
+        value = self.query[key].strip().lower()
+        if value not in ("1", "true", "yes", "0", "false", "no"):
+            raise SourceError(f"{self.raw}: query parameter '{key}' must be 1 or 0 (true/false, yes/no), "
+                              f"got '{self.query[key]}'")
+        return value in ("1", "true", "yes")
+
     def size(self) -> tuple[int, int] | None:
         if "size" not in self.query:
             return None

@@ -392,7 +392,8 @@ def train(preset: TrainPreset, out: str | Path, progress: bool = True) -> dict[s
         with open(log_path, "a") as fh:
             fh.write(json.dumps(row) + "\n")
             fh.flush()
-            os.fsync(fh.fileno())
+            from proxytta_edge.adapters.atomic import fsync_file
+            fsync_file(fh)
 
     train_bank = FrameBank(preset.train, progress, cache_dir=out / "checkpoints" / "frames")
     val_bank = FrameBank(preset.val, progress, cache_dir=out / "checkpoints" / "frames")

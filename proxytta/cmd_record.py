@@ -68,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
 def _writer(args: argparse.Namespace) -> Any:
     if args.format == "rosbag":
         from proxytta_edge.adapters.errors import KitError
-        from proxytta_edge.adapters.rosbag_writer import RosbagWriter
+        from proxytta_edge.adapters.rosbag_io import RosbagWriter
 
         if args.append:
             raise KitError("record: --append continues the kit's folder format only; a rosbag recording is "

@@ -13,7 +13,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer as Writer2
 from rosbags.typesys import Stores, get_typestore
 
 from proxytta_edge.adapters import open_source
-from proxytta_edge.adapters import rosbag_msgs as rm
+from proxytta_edge.adapters import rosbag_io as rm
 from proxytta_edge.adapters.source import SourceError
 from proxytta_edge.cli import main
 

@@ -1,16 +1,21 @@
-"""`rosbag:PATH?image=TOPIC&depth=TOPIC&info=TOPIC[&cloud=TOPIC|scan=TOPIC&extrinsics=FILE][&tolerance=S]`
+"""`rosbag:PATH?image=TOPIC&depth=TOPIC&info=TOPIC[&cloud=TOPIC|scan=TOPIC&extrinsics=FILE][&tolerance=S][&rectified=1|0]`
 
 PATH: a ROS 1 `.bag`, a ROS 2 bag folder (metadata.yaml with sqlite3 or MCAP storage), a plain `.mcap` or `.db3`
 file, read with `rosbags` (pure Python, no ROS install). Without topic keys, `proxytta data info rosbag:PATH`
-lists the bag's usable topics and prints a URI to start from.
+lists the bag's usable topics and prints a URI to start from. Messages are decoded by ../rosbag_io.py (the
+format's one module: messages and the writer).
 
 Keys (besides frames, size, sparse, seed, trial and the corruptions every source takes):
 - `image` (required): the colour topic (Image or CompressedImage); its header stamps are the frames' times and
   order (t = header stamp, s).
 - `depth`: a depth image registered to the colour image (same size, e.g. RealSense's aligned_depth_to_color):
   the dense ground truth, and what `sparse=` samples from when there is no measured sparse input.
-- `info`: CameraInfo: K (distortion coefficients and model go to meta; the images are used as recorded, so
-  use rectified topics), checked against the image size; or give `fx, fy, cx, cy` instead.
+- `info`: CameraInfo, checked against the image size; or give `fx, fy, cx, cy` instead. A rectified image
+  topic (`rectified=1`; by default when the topic's name says so: image_rect, image_rect_color, .../rect/...)
+  has the intrinsics of P[:3,:3]; a raw one (`rectified=0`, e.g. image_raw) those of K, and when its D is not
+  zero the colour image, the depth (nearest) and the sparse image (each point moved) are undistorted with K
+  and D (plumb_bob, rational_polynomial, equidistant; another model with D ≠ 0 is refused). A P[:3,:3] that
+  differs from K is logged at open, saying which one is used.
 - `cloud` (PointCloud2) or `scan` (LaserScan), with `extrinsics=FILE` (the 4×4 T_cam_from_sensor of the paired
   sources, adapters/projection.py; from the cloud's / scan's frame to the camera's optical frame): projected
   into the camera with the frame's K as the sparse input (sparse=native, the default then).
@@ -23,20 +28,24 @@ Keys (besides frames, size, sparse, seed, trial and the corruptions every source
 
 Opening reads the chosen topics once to index their stamps (no image is kept; a process that opens the same
 unchanged bag again, as replay does per trial, reuses the index); frames are decoded when asked for, each with
-one seek into the bag. meta: image_stamp, depth_stamp / cloud_stamp / ... and their dt,
-distortion, distortion_model, frame_id.
+one seek into the bag. The index pass reads the stamps off the serialised headers (`rosbag_io.raw_stamp`); of
+the image topics only each connection's first message is decoded, to check its encoding. meta: image_stamp,
+depth_stamp / cloud_stamp / ... and their dt, distortion, distortion_model, rectified, intrinsics ("P" or
+"K"), undistorted, frame_id.
 """
 from __future__ import annotations
 
 import logging
+import re
 import threading
 from contextlib import suppress
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
-from .. import rosbag_msgs as rm
+from .. import rosbag_io as rm
 from ..frame import Frame
 from ..projection import load_extrinsics, project_points, project_scan, transform_points
 from ..source import RecordedSource, SourceError, SourceURI, encode_query
@@ -48,6 +57,17 @@ log = logging.getLogger(__name__)
 TOPIC_KEYS = ("image", "depth", "info", "cloud", "scan", "sparse_image")
 DEFAULT_TOLERANCE = 0.02  # s
 NEEDS_EXTRINSICS = ("cloud", "scan")
+UNDISTORTED_MODELS = ("plumb_bob", "rational_polynomial", "equidistant")  # OpenCV's models of CameraInfo
+_RECTIFIED_NAME = re.compile(r"(^|[/_])rect(ified)?([/_]|$)")
+
+
+def _calibration_key(info: dict[str, Any]) -> tuple:
+    return tuple(info[k].tobytes() for k in ("K", "P", "D")) + (info["model"],)
+
+
+def rectified_by_name(topic: str) -> bool:
+    """Whether an image topic's name says it is rectified (image_rect, image_rect_color, .../rect/...)."""
+    return bool(_RECTIFIED_NAME.search(topic))
 
 
 def _bag_path(uri: SourceURI) -> Path:
@@ -94,6 +114,8 @@ def list_topics(reader: Any) -> list[dict[str, Any]]:
         if mt in (rm.IMAGE, rm.COMPRESSED) and info.msgcount:
             msg = _first(reader, info.connections)
             kind, encoding = rm.image_kind(mt, msg) or "image (unusable)", rm.encoding_of(mt, msg)
+            if kind == "depth" and name == rm.SPARSE_TOPIC:  # what `record --format rosbag` wrote: sparse input
+                kind = "sparse"
         elif mt in (rm.CAMERA_INFO, rm.CLOUD, rm.SCAN):
             kind = {rm.CAMERA_INFO: "info", rm.CLOUD: "cloud", rm.SCAN: "scan"}[mt]
         if kind:
@@ -116,7 +138,7 @@ def suggest_uri(path: str, topics: list[dict[str, Any]]) -> str | None:
     if image is None:
         return None
     keys = {"image": image, "depth": _pick(topics, "depth", ("aligned", "depth")),
-            "info": _pick(topics, "info", (image.rsplit("/", 1)[0],))}
+            "info": _pick(topics, "info", (image.rsplit("/", 1)[0],)), "sparse_image": _pick(topics, "sparse", ())}
     cloud = _pick(topics, "cloud", ()) or _pick(topics, "scan", ())
     if cloud and not keys["depth"]:
         keys["cloud" if any(t["topic"] == cloud and t["kind"] == "cloud" for t in topics) else "scan"] = cloud
@@ -161,7 +183,7 @@ class RosbagSource(RecordedSource):
     default_sparse = "harris"
 
     def __init__(self, uri: SourceURI):
-        check_query(uri, (*TOPIC_KEYS, "extrinsics", "tolerance", *K_QUERY_KEYS))
+        check_query(uri, (*TOPIC_KEYS, "extrinsics", "tolerance", "rectified", *K_QUERY_KEYS))
         self.uri = uri
         q = uri.query
         if "image" not in q:
@@ -182,6 +204,9 @@ class RosbagSource(RecordedSource):
             self.T = load_extrinsics(q["extrinsics"])
         self.native_sparse = any(k in q for k in ("cloud", "scan", "sparse_image"))
         self.K_query = K_from_query(uri)
+        self.rectified = uri.flag("rectified", rectified_by_name(q["image"]))
+        self._calib: dict[tuple, tuple[np.ndarray, dict[str, Any]]] = {}  # per calibration: K, meta
+        self._maps: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}  # per calibration and size: remap tables
         if self.K_query is None and "info" not in q:
             raise SourceError(f"{uri.raw}: no intrinsics: give info=CAMERA_INFO_TOPIC or fx, fy, cx, cy")
         self._readers: dict[int, Any] = {}
@@ -191,6 +216,8 @@ class RosbagSource(RecordedSource):
         try:
             self._conns = self._connections(reader)
             self._index(reader)
+            if self._infos and self.K_query is None:
+                self._check_calibration(self._infos[0][1])
             super().__init__(uri)
         except BaseException:
             self._close_readers()
@@ -246,16 +273,24 @@ class RosbagSource(RecordedSource):
         entries: dict[str, list[tuple[float, int, int, int]]] = {k: [] for k in self.topics}
         infos: list[tuple[float, dict[str, Any]]] = []
         seen: dict[tuple[int, int], int] = {}
+        checked: set[int] = set()  # image connections whose encoding was checked (on their first message)
         for conn, ts, raw in reader.messages(connections=[c for cs in self._conns.values() for c in cs]):
-            msg = reader.deserialize(raw, conn.msgtype)
             nth = seen.get((conn.id, ts), 0)  # several messages of one connection at one bag time
             seen[(conn.id, ts)] = nth + 1
-            stamp = rm.stamp_of(msg) or ts * 1e-9  # a driver that leaves the stamp 0: the bag's receive time
-            for key in where[conn.id]:
+            keys = where[conn.id]
+            msg = None
+            if "info" in keys or (conn.id not in checked and conn.msgtype in (rm.IMAGE, rm.COMPRESSED)):
+                msg = reader.deserialize(raw, conn.msgtype)  # CameraInfo (small), or an image topic's first
+                checked.add(conn.id)
+                stamp = rm.stamp_of(msg)
+            else:  # the payload (an image, a cloud) stays undecoded: only its stamp is needed now
+                stamp = rm.raw_stamp(raw, reader.is2)
+            stamp = stamp or ts * 1e-9  # a driver that leaves the stamp 0: the bag's receive time
+            for key in keys:
                 if key == "info":
                     infos.append((stamp, rm.camera_info(msg)))
                     continue
-                if key in ("image", "depth", "sparse_image"):
+                if msg is not None and key in ("image", "depth", "sparse_image"):
                     self._check_kind(key, conn.msgtype, msg)
                 entries[key].append((stamp, conn.id, ts, nth))
         for key in entries:
@@ -314,22 +349,84 @@ class RosbagSource(RecordedSource):
                 return c.msgtype, reader.deserialize(raw, c.msgtype), stamp
         raise SourceError(f"{self.uri.raw}: topic {self.topics[key]}: the message at {ts} ns is gone")
 
-    def _intrinsics(self, t: float, h: int, w: int) -> tuple[np.ndarray, dict[str, Any]]:
+    def _check_calibration(self, info: dict[str, Any], warn: bool = True) -> None:
+        """Refuse what cannot be read right, and say which intrinsics are used when P and K differ."""
+        where = f"{self.uri.raw}: CameraInfo {self.topics['info']}"
+        K, P = info["K"], info["P"][:, :3]
+        if self.rectified:
+            check_K(P, f"{where} P[:3,:3] (rectified image; give rectified=0 for a raw one)")
+        else:
+            check_K(K, f"{where} K")
+            if info["D"].any() and info["model"] not in UNDISTORTED_MODELS:
+                raise SourceError(f"{where}: distortion model '{info['model']}' with D ≠ 0 on the raw image "
+                                  f"{self.topics['image']}: the kit undistorts {', '.join(UNDISTORTED_MODELS)}; "
+                                  "give the rectified image topic (or rectified=1 if this one is)")
+        if warn and not np.allclose(P, K, rtol=1e-6, atol=1e-6):
+            def fc(m: np.ndarray) -> str:
+                return f"fx {m[0, 0]:g}, fy {m[1, 1]:g}, cx {m[0, 2]:g}, cy {m[1, 2]:g}"
+            how = ("rectified: intrinsics from P (give rectified=0 if it is the raw image)" if self.rectified else
+                   "raw: intrinsics from K" + (", undistorted with D" if info["D"].any() else "") +
+                   " (give rectified=1 if it is already rectified)")
+            log.warning("%s: P[:3,:3] (%s) differs from K (%s); %s is read as %s", where, fc(P), fc(K),
+                        self.topics["image"], how)
+
+    def _intrinsics(self, t: float, h: int, w: int) -> tuple[np.ndarray, dict[str, Any], dict | None]:
+        """K, meta, and the CameraInfo to undistort with (None: the image is used as it is)."""
         if self.K_query is not None:
-            return self.K_query.copy(), {}
+            return self.K_query.copy(), {}, None
         info = self._infos[int(np.argmin(np.abs(self._info_stamps - t)))][1]
         if (info["height"], info["width"]) != (h, w) and info["height"] and info["width"]:
             raise SourceError(f"{self.uri.raw}: CameraInfo {self.topics['info']} is for {info['width']}×"
                               f"{info['height']} images, {self.topics['image']} is {w}×{h}")
-        K = check_K(info["K"], f"{self.uri.raw}: CameraInfo {self.topics['info']} K")
-        return K, {"distortion": info["D"], "distortion_model": info["model"]}
+        key = _calibration_key(info)
+        if key not in self._calib:
+            self._check_calibration(info, warn=False)
+            where = f"{self.uri.raw}: CameraInfo {self.topics['info']}"
+            K = check_K(info["P"][:, :3] if self.rectified else info["K"],
+                        f"{where} {'P[:3,:3]' if self.rectified else 'K'}")
+            undistort = not self.rectified and bool(info["D"].any())
+            self._calib[key] = (K, {"distortion": info["D"], "distortion_model": info["model"],
+                                  "rectified": self.rectified, "intrinsics": "P" if self.rectified else "K",
+                                  "undistorted": undistort})
+        K, meta = self._calib[key]
+        return K.copy(), dict(meta), info if meta["undistorted"] else None
+
+    def _undistort(self, img: np.ndarray, info: dict[str, Any], interp: int) -> np.ndarray:
+        """A raw image (colour, or dense depth with INTER_NEAREST) undistorted with the CameraInfo's K and D."""
+        h, w = img.shape[:2]
+        key = (*_calibration_key(info), h, w)
+        if key not in self._maps:
+            K, D = info["K"], info["D"]
+            if info["model"] == "equidistant":
+                maps = cv2.fisheye.initUndistortRectifyMap(K, D[:4], np.eye(3), K, (w, h), cv2.CV_32FC1)
+            else:
+                maps = cv2.initUndistortRectifyMap(K, D, None, K, (w, h), cv2.CV_32FC1)
+            self._maps[key] = maps
+        mx, my = self._maps[key]
+        return cv2.remap(img, mx, my, interp, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+    def _undistort_sparse(self, sparse: np.ndarray, info: dict[str, Any]) -> np.ndarray:
+        """A raw sparse depth image undistorted point by point (a remap would drop or copy points)."""
+        v, u = np.nonzero(sparse)
+        if not v.size:
+            return sparse
+        pts = np.stack([u, v], axis=1).astype(np.float64).reshape(-1, 1, 2)
+        K, D = info["K"], info["D"]
+        if info["model"] == "equidistant":
+            xy = cv2.fisheye.undistortPoints(pts, K, D[:4]).reshape(-1, 2)
+        else:
+            xy = cv2.undistortPoints(pts, K, D).reshape(-1, 2)
+        z = sparse[v, u].astype(np.float64)
+        return project_points(np.stack([xy[:, 0] * z, xy[:, 1] * z, z], axis=1), K, *sparse.shape)
 
     def _read(self, i: int) -> Frame:
         rec = self.records[i]
         mt, msg, t = self._message("image", rec["image"])
         rgb = rm.colour(mt, msg, self.topics["image"])
         h, w = rgb.shape[:2]
-        K, meta = self._intrinsics(t, h, w)
+        K, meta, raw = self._intrinsics(t, h, w)
+        if raw is not None:
+            rgb = self._undistort(rgb, raw, cv2.INTER_LINEAR)
         meta.update(image_stamp=t, frame_id=msg.header.frame_id)
         dense: dict[str, np.ndarray] = {}
         for key in ("depth", "sparse_image"):
@@ -340,6 +437,9 @@ class RosbagSource(RecordedSource):
                     raise SourceError(f"{self.uri.raw}: {self.topics[key]} is {dense[key].shape[1]}×"
                                       f"{dense[key].shape[0]} but {self.topics['image']} is {w}×{h}: the depth must "
                                       "be registered to the colour image (e.g. aligned_depth_to_color)")
+                if raw is not None:
+                    dense[key] = (self._undistort(dense[key], raw, cv2.INTER_NEAREST) if key == "depth"
+                                  else self._undistort_sparse(dense[key], raw))
                 meta.update({f"{key}_stamp": ds, f"{key}_dt": ds - t})
         sparse = dense.get("sparse_image")
         for key in ("cloud", "scan"):
