@@ -238,3 +238,21 @@ def test_uncommitted_frames_are_not_in_the_recording(tmp_path):
     assert (tmp_path / "rec" / "index.jsonl").read_bytes() == b""  # ... but no frame is committed yet
     w.close()
     assert len(open_source(f"folder:{tmp_path / 'rec'}")) == 3
+
+
+def test_durability_is_written_once():
+    """Every writer of the kit makes files durable through adapters/atomic.py (fsync_file, fsync_dir,
+    make_durable): no other module calls os.fsync or reaches for libc's syncfs."""
+    import ast
+
+    root = Path(__file__).resolve().parents[1]
+    offenders = []
+    for folder in ("adapters", "edge_runtime", "export", "proxytta", "sweeps", "tools"):
+        for path in sorted((root / folder).rglob("*.py")):
+            if path == root / "adapters" / "atomic.py":
+                continue
+            text = path.read_text()
+            for node in ast.walk(ast.parse(text)):
+                if isinstance(node, ast.Attribute) and node.attr in ("fsync", "fdatasync", "syncfs"):
+                    offenders.append(f"{path.relative_to(root)}:{node.lineno} {ast.unparse(node)}")
+    assert not offenders, offenders

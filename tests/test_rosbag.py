@@ -358,7 +358,7 @@ def calibrated_messages(ts, model: str = "plumb_bob", dist=D, p=P):
         out.append(("/cam/sparse", rm.IMAGE, ns, rm.image_msg(ts, hdr, sparse, "32FC1")))
         out.append(("/cam/color/camera_info", rm.CAMERA_INFO, ns,
                     rm.camera_info_msg(ts, hdr, K, H, W, dist, model=model, P=p)))
-        for name, Kc in (("/lidar/k", K), ("/lidar/p", p[:, :3])):
+        for name, Kc in (("/lidar/k", K), ("/lidar/p", p[:, :3]))[:2 if p.any() else 1]:  # no cloud through P = 0
             out.append((name, rm.CLOUD, ns, rm.cloud_msg(ts, rm.header(ts, t, "lidar"), cloud_in_lidar_frame(Kc))))
     return out
 
@@ -665,3 +665,16 @@ def test_a_live_recording_to_the_same_path_is_refused(tmp_path, capsys):
     finally:
         proc.kill()
         proc.wait()
+
+
+def test_scan_speed_tool_times_opening_a_bag(tmp_path, capsys):
+    """tools/rosbag_scan_speed.py (the figure in docs/ROS.md), on a small bag."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    try:
+        import rosbag_scan_speed
+    finally:
+        sys.path.pop(0)
+    assert rosbag_scan_speed.main(["--frames", "20", "--size", "12x16", "--repeats", "2",
+                                   "--bag", str(tmp_path / "b")]) == 0
+    out = capsys.readouterr().out
+    assert "frames paired: 20" in out and "open (stamp scan) s:" in out
