@@ -405,13 +405,18 @@ def test_raw_topic_takes_k_and_is_undistorted(tmp_path, extrinsics, caplog):
 
 
 def test_raw_sparse_image_is_undistorted_point_by_point(tmp_path):
-    bag = write_ros2(tmp_path / "cal", calibrated_messages)
+    wide = np.array([-0.25, 0.05, 0, 0, 0])  # barrel distortion: the corner points move by a pixel or more
+    bag = write_ros2(tmp_path / "cal", lambda ts: calibrated_messages(ts, dist=wide))
     with open_source(_calibrated_uri(bag, RAW, "&sparse_image=/cam/sparse")) as src:
         f = src[0]
     assert np.count_nonzero(f.sparse) == len(PIXELS)  # every point moved, none dropped or copied
+    moved = 0
     for r, c, z in PIXELS:
-        x, y = cv2.undistortPoints(np.array([[[c, r]]], np.float64), K, D).reshape(2)
-        assert f.sparse[int(np.floor(K[1, 1] * y + K[1, 2] + 0.5)), int(np.floor(K[0, 0] * x + K[0, 2] + 0.5))] == z
+        x, y = cv2.undistortPoints(np.array([[[c, r]]], np.float64), K, wide).reshape(2)
+        row, col = int(np.floor(K[1, 1] * y + K[1, 2] + 0.5)), int(np.floor(K[0, 0] * x + K[0, 2] + 0.5))
+        assert f.sparse[row, col] == z
+        moved += (row, col) != (r, c)
+    assert moved == 2
 
 
 def test_rectified_key_overrides_the_name(tmp_path, caplog):
