@@ -91,6 +91,17 @@ def bag_messages(ts, n: int = 5, compressed: bool = False, late_depth: int | Non
     return out
 
 
+def colour_stream(ts, extra, n: int = 2):
+    """n rgb8 colour frames at 30 Hz and, beside each, the messages `extra(ts, t, i, header)` gives."""
+    out = []
+    for i in range(n):
+        t = T0 + i * PERIOD
+        hdr = rm.header(ts, t, "camera_color_optical_frame")
+        out.append(("/cam/color/image_raw", rm.IMAGE, int(t * 1e9), rm.image_msg(ts, hdr, colour_at(i), "rgb8")))
+        out += extra(ts, t, i, hdr)
+    return out
+
+
 def write_ros1(path: Path, messages) -> Path:
     ts = get_typestore(Stores.ROS1_NOETIC)
     with Writer1(path) as w:
@@ -292,22 +303,16 @@ def test_laser_scan_projects_through_the_extrinsics(tmp_path, extrinsics):
         ranges[int(round((a - angle_min) / inc))] = r
     ranges[1] = 0.05  # below range_min: dropped
 
-    def messages(ts):
-        out = []
-        for i in range(2):
-            t = T0 + i * PERIOD
-            hdr = rm.header(ts, t, "camera_color_optical_frame")
-            out.append(("/cam/color/image_raw", rm.IMAGE, int(t * 1e9), rm.image_msg(ts, hdr, colour_at(i), "rgb8")))
-            out.append(("/cam/depth", rm.IMAGE, int(t * 1e9),
-                        rm.image_msg(ts, hdr, depth_mm_at(i).astype(np.float32) / 1000, "32FC1")))
-            scan = ts.types[rm.SCAN](header=rm.header(ts, t + 0.001, "laser"), angle_min=angle_min,
-                                     angle_max=angle_min + 7 * inc, angle_increment=inc, time_increment=0.0,
-                                     scan_time=0.1, range_min=0.1, range_max=12.0, ranges=ranges,
-                                     intensities=np.zeros(8, np.float32))
-            out.append(("/scan", rm.SCAN, int((t + 0.001) * 1e9), scan))
-        return out
+    def depth_and_scan(ts, t, i, hdr):
+        scan = ts.types[rm.SCAN](header=rm.header(ts, t + 0.001, "laser"), angle_min=angle_min,
+                                 angle_max=angle_min + 7 * inc, angle_increment=inc, time_increment=0.0,
+                                 scan_time=0.1, range_min=0.1, range_max=12.0, ranges=ranges,
+                                 intensities=np.zeros(8, np.float32))
+        return [("/cam/depth", rm.IMAGE, int(t * 1e9),
+                 rm.image_msg(ts, hdr, depth_mm_at(i).astype(np.float32) / 1000, "32FC1")),
+                ("/scan", rm.SCAN, int((t + 0.001) * 1e9), scan)]
 
-    bag = write_ros2(tmp_path / "scan", messages)
+    bag = write_ros2(tmp_path / "scan", lambda ts: colour_stream(ts, depth_and_scan))
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     with open_source(f"rosbag:{bag}?image=/cam/color/image_raw&depth=/cam/depth&scan=/scan&extrinsics={extrinsics}"
                      f"&fx={fx}&fy={fy}&cx={cx}&cy={cy}") as src:
@@ -497,14 +502,9 @@ def layout_cloud(ts, hdr, points: np.ndarray, layout: str, drop_last_padding: bo
 
 def _cloud_bag(tmp_path: Path, layout: str, ros1: bool, **kw) -> Path:
     def messages(ts):
-        out = []
-        for i in range(2):
-            t = T0 + i * PERIOD
-            hdr = rm.header(ts, t, "camera_color_optical_frame")
-            out.append(("/cam/color/image_raw", rm.IMAGE, int(t * 1e9), rm.image_msg(ts, hdr, colour_at(i), "rgb8")))
-            out.append(("/points", rm.CLOUD, int(t * 1e9),
-                        layout_cloud(ts, rm.header(ts, t, "lidar"), cloud_in_lidar_frame(), layout, **kw)))
-        return out
+        return colour_stream(ts, lambda ts, t, i, hdr: [
+            ("/points", rm.CLOUD, int(t * 1e9),
+             layout_cloud(ts, rm.header(ts, t, "lidar"), cloud_in_lidar_frame(), layout, **kw))])
     return write_ros1(tmp_path / "c.bag", messages) if ros1 else write_ros2(tmp_path / "c", messages)
 
 
