@@ -267,7 +267,7 @@ def clean_partials(path: Path) -> list[Path]:
     removed = []
     for tmp in sorted(path.parent.glob(f".{path.name}{PARTIAL}*")):
         pid = tmp.name[len(path.name) + 1 + len(PARTIAL):]
-        if not pid.isdigit() or tmp in _OPEN:
+        if not pid.isdigit() or tmp.resolve() in _OPEN:
             continue
         if int(pid) != os.getpid() and pid_alive(int(pid)):
             raise SourceError(f"'{path}': process {pid} is recording to it ({tmp.name}); choose another --out")
@@ -302,7 +302,7 @@ class RosbagWriter:
         clean_partials(self.path)
         self._tmp_parent = self.path.parent / f".{self.path.name}{PARTIAL}{os.getpid()}"
         self._tmp_parent.mkdir(parents=True)
-        _OPEN.add(self._tmp_parent)
+        _OPEN.add(self._tmp_parent.resolve())
         try:
             self.typestore = get_typestore(Stores.LATEST)
             self._writer = Writer(self._tmp_parent / self.path.name, version=9, storage_plugin=StoragePlugin.MCAP)
@@ -318,7 +318,7 @@ class RosbagWriter:
         self._closed = False
 
     def _discard(self) -> None:
-        _OPEN.discard(self._tmp_parent)
+        _OPEN.discard(self._tmp_parent.resolve())
         shutil.rmtree(self._tmp_parent, ignore_errors=True)
 
     def _conn(self, key: str, msgtype: str) -> Any:

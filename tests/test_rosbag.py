@@ -424,6 +424,17 @@ def test_raw_sparse_image_is_undistorted_point_by_point(tmp_path):
     assert moved == 2
 
 
+@pytest.mark.parametrize("topic, rectified", [
+    ("/camera/color/image_rect_color", True), ("/zed/left/image_rect_color/compressed", True),
+    ("/camera/infra1/image_rect_raw", True), ("/stereo/left/rect/image", True), ("/cam/image_rect", True),
+    ("/camera/color/image_raw", False), ("/camera/image_color", False), ("/direct/image_raw", False),
+    ("/camera/rectangle/image", False)])
+def test_a_topics_name_says_whether_it_is_rectified(topic, rectified):
+    from proxytta_edge.adapters.readers.rosbag import rectified_by_name
+
+    assert rectified_by_name(topic) is rectified
+
+
 def test_rectified_key_overrides_the_name(tmp_path, caplog):
     bag = write_ros2(tmp_path / "cal", calibrated_messages)
     with open_source(_calibrated_uri(bag, RECT, "&rectified=0")) as src:

@@ -65,6 +65,10 @@ def _calibration_key(info: dict[str, Any]) -> tuple:
     return tuple(info[k].tobytes() for k in ("K", "P", "D")) + (info["model"],)
 
 
+def _fxy(m: np.ndarray) -> str:
+    return f"fx {m[0, 0]:g}, fy {m[1, 1]:g}, cx {m[0, 2]:g}, cy {m[1, 2]:g}"
+
+
 def rectified_by_name(topic: str) -> bool:
     """Whether an image topic's name says it is rectified (image_rect, image_rect_color, .../rect/...)."""
     return bool(_RECTIFIED_NAME.search(topic))
@@ -362,12 +366,10 @@ class RosbagSource(RecordedSource):
                                   f"{self.topics['image']}: the kit undistorts {', '.join(UNDISTORTED_MODELS)}; "
                                   "give the rectified image topic (or rectified=1 if this one is)")
         if warn and not np.allclose(P, K, rtol=1e-6, atol=1e-6):
-            def fc(m: np.ndarray) -> str:
-                return f"fx {m[0, 0]:g}, fy {m[1, 1]:g}, cx {m[0, 2]:g}, cy {m[1, 2]:g}"
             how = ("rectified: intrinsics from P (give rectified=0 if it is the raw image)" if self.rectified else
                    "raw: intrinsics from K" + (", undistorted with D" if info["D"].any() else "") +
                    " (give rectified=1 if it is already rectified)")
-            log.warning("%s: P[:3,:3] (%s) differs from K (%s); %s is read as %s", where, fc(P), fc(K),
+            log.warning("%s: P[:3,:3] (%s) differs from K (%s); %s is read as %s", where, _fxy(P), _fxy(K),
                         self.topics["image"], how)
 
     def _intrinsics(self, t: float, h: int, w: int) -> tuple[np.ndarray, dict[str, Any], dict | None]:
