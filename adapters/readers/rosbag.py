@@ -18,7 +18,7 @@ Keys (besides frames, size, sparse, seed, trial and the corruptions every source
   differs from K is logged at open, saying which one is used.
 - `cloud` (PointCloud2) or `scan` (LaserScan), with `extrinsics=FILE` (the 4×4 T_cam_from_sensor of the paired
   sources, adapters/projection.py; from the cloud's / scan's frame to the camera's optical frame): projected
-  into the camera with the frame's K as the sparse input (sparse=native, the default then).
+  into the camera with the frame's intrinsics as the sparse input (sparse=native, the default then).
 - `sparse_image`: a depth image topic that already is the sparse input (what `proxytta record --format rosbag`
   writes), the default sparse input when given.
 - `tolerance` (s, default 0.02): the partners of a colour frame are the messages nearest in header stamp and
@@ -59,6 +59,7 @@ DEFAULT_TOLERANCE = 0.02  # s
 NEEDS_EXTRINSICS = ("cloud", "scan")
 UNDISTORTED_MODELS = ("plumb_bob", "rational_polynomial", "equidistant")  # OpenCV's models of CameraInfo
 _RECTIFIED_NAME = re.compile(r"(^|[/_])rect(ified)?([/_]|$)")
+_WARNED: set[str] = set()  # URIs whose P ≠ K warning this process gave (replay opens a source per trial)
 
 
 def _calibration_key(info: dict[str, Any]) -> tuple:
@@ -365,7 +366,8 @@ class RosbagSource(RecordedSource):
                 raise SourceError(f"{where}: distortion model '{info['model']}' with D ≠ 0 on the raw image "
                                   f"{self.topics['image']}: the kit undistorts {', '.join(UNDISTORTED_MODELS)}; "
                                   "give the rectified image topic (or rectified=1 if this one is)")
-        if warn and not np.allclose(P, K, rtol=1e-6, atol=1e-6):
+        if warn and self.uri.raw not in _WARNED and not np.allclose(P, K, rtol=1e-6, atol=1e-6):
+            _WARNED.add(self.uri.raw)
             how = ("rectified: intrinsics from P (give rectified=0 if it is the raw image)" if self.rectified else
                    "raw: intrinsics from K" + (", undistorted with D" if info["D"].any() else "") +
                    " (give rectified=1 if it is already rectified)")
