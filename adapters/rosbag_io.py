@@ -270,7 +270,8 @@ def clean_partials(path: Path) -> list[Path]:
         if not pid.isdigit() or tmp.resolve() in _OPEN:
             continue
         if int(pid) != os.getpid() and pid_alive(int(pid)):
-            raise SourceError(f"'{path}': process {pid} is recording to it ({tmp.name}); choose another --out")
+            raise SourceError(f"'{path}': process {pid} is recording to it ({tmp.name}); choose another --out "
+                              f"(or, if process {pid} is no recorder, remove {tmp})")
         shutil.rmtree(tmp, ignore_errors=True)
         log.info("removed %s, left by a recording that was killed", tmp)
         removed.append(tmp)

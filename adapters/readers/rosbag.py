@@ -366,7 +366,7 @@ class RosbagSource(RecordedSource):
                 raise SourceError(f"{where}: distortion model '{info['model']}' with D ≠ 0 on the raw image "
                                   f"{self.topics['image']}: the kit undistorts {', '.join(UNDISTORTED_MODELS)}; "
                                   "give the rectified image topic (or rectified=1 if this one is)")
-        if warn and self.uri.raw not in _WARNED and not np.allclose(P, K, rtol=1e-6, atol=1e-6):
+        if warn and P.any() and self.uri.raw not in _WARNED and not np.allclose(P, K, rtol=1e-6, atol=1e-6):
             _WARNED.add(self.uri.raw)
             how = ("rectified: intrinsics from P (give rectified=0 if it is the raw image)" if self.rectified else
                    "raw: intrinsics from K" + (", undistorted with D" if info["D"].any() else "") +
