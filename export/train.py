@@ -1,6 +1,7 @@
 """Source-domain stages (docs/METHOD.md): stage 0 supervised pretraining of the backbone (m_φ bypassed),
 stage a the adaptation layer alone, stage b the proxy heads (BYOL). Each stage is resumable from its
-checkpoint, validates after every epoch, and appends to a JSON-lines log."""
+checkpoint, validates after every epoch, and appends to a JSON-lines log. Batches come from DataLoader workers
+(train_data), on the CPU or a GPU, in one process or several under torchrun (train_dist); docs/TRAINING.md."""
 from __future__ import annotations
 
 import json
@@ -23,7 +24,10 @@ from .archs import build_network
 from .losses import SUPERVISED_LOSSES, loss_proxy, supervised_loss
 from .model import ContractNet, ModelConfig, save_model, to_tensors
 from .proxy import ProxyHeads
-from .train_augment import SparseAugment, misregister, photometric
+from .train_augment import SparseAugment
+from .train_data import (MEMORY_FRAMES_MAX, BatchRecipe, LazyFrames, StepBatches, draw_batch, source_length,
+                         step_loader, step_random)
+from .train_dist import Place, autocast, average_gradients, barrier, grad_scaler, mean_over_ranks, on_cpu, wrap
 
 REPO = Path(__file__).resolve().parents[1]
 REAL_DATA = Path(os.environ.get("PROXYTTA_REAL_DATA", REPO.parent / "shared" / "data" / "real"))
@@ -38,13 +42,15 @@ class StageConfig:
 
 @dataclass
 class TrainPreset:
+    """A training recipe: what a config file (train_config, docs/TRAINING.md) holds, key for key."""
+
     name: str
     profile: str = "indoor"
     size: tuple[int, int] = (240, 320)
     crop: tuple[int, int] | None = (128, 160)  # random training crops (the net is fully convolutional)
     train: list[str] = field(default_factory=list)  # source URIs; {real} = the shared real-data folder
     val: list[str] = field(default_factory=list)
-    batch: int = 8
+    batch: int = 8  # the global batch (split over the processes under torchrun)
     stage0: StageConfig = field(default_factory=lambda: StageConfig(8, 250, 2e-3))
     stage_a: StageConfig = field(default_factory=lambda: StageConfig(2, 150, 1e-3))
     stage_b: StageConfig = field(default_factory=lambda: StageConfig(2, 150, 1e-3))
@@ -52,111 +58,39 @@ class TrainPreset:
     seed: int = 0
     augment: bool = False  # photometric + per-sample sparse density/pattern augmentation (SparseAugment)
     photometric: bool = False  # photometric augmentation alone (train_augment.photometric), sparse input as stored
-    init: str | None = None  # a model folder (relative to the repository) whose matching weights start stage 0
+    # a model folder whose matching weights start the network: with stage 0 a warm start, without it (stages
+    # a, b) the network as it is (the preparation of someone else's backbone)
+    init: str | None = None
     misalign: float = 0.0  # > 0: colour shifted up to this many px against depth, sometimes blurred (misregister)
-    # how m_φ starts stage a: "kaiming" (the official code: a random conv, which stage a's 150 steps never fully
-    # recover: +3.5 to +10.7 % validation MAE over stage 0 in every model trained so far) or "identity"
+    # how m_φ starts stage a: "kaiming" (the official code's random conv) or "identity" (stage 0's accuracy)
     adapter_init: str = "kaiming"
     # > 0: the network starts from pretrained weights (its `load_pretrained`, from the shared weights folder) and
     # stage 0 fine-tunes those layers (its `pretrained_parameters`) at this learning rate, the rest at stage0.lr
     pretrained_lr: float = 0.0
     loss: str = "l1l2"  # stage 0's supervised loss (losses.SUPERVISED_LOSSES)
+    stages: tuple[str, ...] = ("0", "a", "b")  # the stages to run, in this order
+    train_weights: tuple[float, ...] | None = None  # each train source's share of the samples (None: per frame)
+    sampling: str = "auto"  # train_data: per-step | per-sample | auto (per-step in one process)
 
 
-# the real target streams (tum_fr1_rpy_late, tum_fr1_desk, NYU) are never trained on
-# every sample draws its own sparse points (SparseAugment), so the bank's own sparse maps are unused: the cheapest
-_H1 = "sparse=uniform:0.001"
-SOURCE_TRAIN = [f"synthetic:indoor?frames=1600&seed=1&size=240x320&{_H1}",
-                f"7scenes:{{real}}/sevenscenes_redkitchen?frames=0:450&size=240x320&{_H1}",
-                f"graspnet:{{real}}/realsense_d435?size=240x320&{_H1}"]
-SOURCE_VAL = ["synthetic:indoor?frames=24&seed=99&size=240x320&sparse=harris",
-              "7scenes:{real}/sevenscenes_redkitchen?frames=460:500:4&size=240x320&sparse=harris"]
-GUIDED = {"propagation": 6}
 ADAPTER_INITS = ("kaiming", "identity")
 
 
-def registered(uris: list[str]) -> list[str]:
-    """The same sources with 7-Scenes' colour image warped into its depth camera (adapters/readers/sevenscenes.py)."""
-    return [u.replace("&size=", "&register=1&size=") if u.startswith("7scenes:") else u for u in uris]
-
-
-PRESETS: dict[str, TrainPreset] = {
-    # the recipe of the shipped models/default: plain EdgeDC, harris 0.5 % with density dropout, no photometric
-    # augmentation (its stage b ran before the target projector kept its own BN statistics and the EMA schedule)
-    "default": TrainPreset(
-        "default",
-        train=["synthetic:indoor?frames=1600&seed=1&size=240x320&sparse=harris",
-               "7scenes:{real}/sevenscenes_redkitchen?frames=0:450:2&size=240x320&sparse=harris"],
-        val=["synthetic:indoor?frames=48&seed=99&size=240x320&sparse=harris",
-             "7scenes:{real}/sevenscenes_redkitchen?frames=460:500:4&size=240x320&sparse=harris"]),
-    # EdgeDC with image-guided propagation, photometric and sparse-pattern augmentation (models/guided: measured
-    # worse than the default on the real targets after this many steps, see its card; not shipped as the default)
-    "guided": TrainPreset("guided", train=SOURCE_TRAIN, val=SOURCE_VAL, batch=8,
-                          stage0=StageConfig(8, 230, 2e-3), stage_a=StageConfig(1, 100, 1e-3),
-                          stage_b=StageConfig(2, 100, 1e-3), model=GUIDED, augment=True),
-    # the same recipe in a few minutes: checks that the image matters before a long run
-    "smoke": TrainPreset("smoke", train=[f"synthetic:indoor?frames=300&seed=1&size=240x320&{_H1}",
-                                         f"7scenes:{{real}}/sevenscenes_redkitchen?frames=0:450:3&size=240x320&{_H1}"],
-                         val=["synthetic:indoor?frames=16&seed=99&size=240x320&sparse=harris",
-                              "7scenes:{real}/sevenscenes_redkitchen?frames=460:500:8&size=240x320&sparse=harris"],
-                         batch=8, stage0=StageConfig(2, 60, 2e-3), stage_a=StageConfig(1, 10, 1e-3),
-                         stage_b=StageConfig(1, 20, 1e-3), model=GUIDED, augment=True),
-    # MSG-CHN (export/msgchn.py), the paper's lightest backbone, on the same data and augmentation: a short run
-    "msgchn": TrainPreset("msgchn", train=SOURCE_TRAIN, val=SOURCE_VAL, batch=8,
-                          stage0=StageConfig(3, 150, 2e-3), stage_a=StageConfig(1, 50, 1e-3),
-                          stage_b=StageConfig(1, 100, 1e-3), model={"arch": "msgchn", "width": 32}, augment=True),
-    # train in simulation, adapt on the robot: the guided recipe on the synthetic domain alone (not run yet)
-    "sim2real": TrainPreset("sim2real", train=SOURCE_TRAIN[:1], val=SOURCE_VAL[:1], batch=8,
-                            stage0=StageConfig(4, 200, 2e-3), stage_a=StageConfig(1, 100, 1e-3),
-                            stage_b=StageConfig(1, 100, 1e-3), model=GUIDED, augment=True),
-    # the guided network warm-started from the plain EdgeDC of models/default, on the guided recipe's sources and
-    # augmentation (models/camera: uses its image, better on TUM fr1/desk, worse on fr1/rpy and NYU; not shipped)
-    "camera": TrainPreset("camera", train=SOURCE_TRAIN,
-                          val=SOURCE_VAL, batch=8, stage0=StageConfig(10, 250, 1e-3),
-                          stage_a=StageConfig(1, 150, 1e-3), stage_b=StageConfig(2, 150, 1e-3), model=GUIDED,
-                          augment=True, init="models/default"),
-    # for tests and smoke runs: seconds, not minutes
-    "tiny": TrainPreset(
-        "tiny", size=(48, 64), crop=None, batch=4,
-        train=["synthetic:indoor?frames=16&seed=1&size=48x64&sparse=uniform:0.02"],
-        val=["synthetic:indoor?frames=4&seed=99&size=48x64&sparse=uniform:0.02"],
-        stage0=StageConfig(3, 10, 3e-3), stage_a=StageConfig(1, 4, 1e-3), stage_b=StageConfig(1, 4, 1e-3),
-        model={"width": 8, "proxy_hidden": 32, "proxy_out": 32},
-    ),
-}
-
-
-# MobileNet-DC (export/mobilenet_dc.py): the ImageNet MobileNetV2 encoder fine-tuned at a twentieth of the new
-# layers' learning rate (so its ImageNet features are kept, not replaced by the kitchen's appearance), m_φ from the
-# identity. Registered 7-Scenes colour (two harris samplings of each frame), synthetic scenes and the RealSense
-# frame, sparse input as the evaluation samples it (harris 0.5 %, up to 30 % of the points dropped). The colour
-# image is augmented as real rigs deliver it (photometric changes, shifted up to 2 px against depth, a third
-# motion-blurred), the output is the prior times exp(residual) and the loss L1: what the real streams preferred in
-# docs/PRETRAINED.md's recipe table (the L1 + L2 loss on the bounded logit output learned the kitchen's appearance
-# and reached 1.7x nearest fill on NYU)
-_MDC_7S = "7scenes:{real}/sevenscenes_redkitchen?frames=0:450&register=1&size=240x320&sparse=harris"
-PRESETS["mobilenet-dc"] = TrainPreset(
-    "mobilenet-dc", train=["synthetic:indoor?frames=400&seed=1&size=240x320&sparse=harris", _MDC_7S,
-                           _MDC_7S + "&trial=1", "graspnet:{real}/realsense_d435?size=240x320&sparse=harris"],
-    val=registered(SOURCE_VAL), batch=8, stage0=StageConfig(6, 250, 1e-3), stage_a=StageConfig(1, 60, 5e-4),
-    stage_b=StageConfig(1, 100, 1e-3), model={"arch": "mobilenet-dc", "width": 32, "extra": {"output": "log"}},
-    loss="l1", photometric=True, misalign=2.0, adapter_init="identity", pretrained_lr=5e-5)
-# the camera recipe on registered 7-Scenes colour: does an image aligned with its depth teach the network to use it?
-PRESETS["camera-reg"] = replace(PRESETS["camera"], name="camera-reg", train=registered(SOURCE_TRAIN),
-                                val=registered(SOURCE_VAL))
-# models/camera trained on: the same steps again on registered colour, m_φ starting as the identity
-PRESETS["camera-reg-cont"] = replace(PRESETS["camera-reg"], name="camera-reg-cont", init="models/camera",
-                                     adapter_init="identity")
-# camera-reg-cont with each colour image shifted up to 2 px against its depth and a third of them motion-blurred
-# (what fast-moving real rigs deliver: TUM fr1/rpy is blurred and off by a few px)
-PRESETS["camera-reg-robust"] = replace(PRESETS["camera-reg-cont"], name="camera-reg-robust", misalign=2.0)
-
-
 def resolve_uri(uri: str) -> str | None:
-    """Fill in {real}; None when the real-data folder is absent (the stage then trains on the rest)."""
+    """Fill in {real} and {repo}; None when the real-data folder is absent (the stage then trains on the rest)."""
+    uri = uri.replace("{repo}", str(REPO))
     if "{real}" not in uri:
         return uri
     return uri.replace("{real}", str(REAL_DATA)) if REAL_DATA.is_dir() else None
+
+
+def resolve_path(path: str) -> Path:
+    """A config's folder path: {repo} filled in; a relative path from the current folder, else from the kit's
+    folder (where the presets' models/ live, in a checkout and in an installed package alike)."""
+    p = Path(path.replace("{repo}", str(REPO)))
+    if p.is_absolute() or p.exists():
+        return p
+    return REPO / p
 
 
 def _load_frames(uri: str, indices: list[int]) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -188,18 +122,19 @@ class FrameBank:
 
         from proxytta_edge.adapters import open_source
 
-        self.rgb, self.sparse, self.gt, self.used = [], [], [], []
+        self.rgb, self.sparse, self.gt, self.used, self.lengths = [], [], [], [], []
         workers = workers or min(4, os.cpu_count() or 1)
         for uri in uris:
             resolved = resolve_uri(uri)
             if resolved is None:
                 continue
             cache = _cache_file(cache_dir, resolved)
+            first = len(self.rgb)
             if cache is not None and cache.is_file():
                 self._add_cached(cache)
                 self.used.append(resolved)
+                self.lengths.append(len(self.rgb) - first)
                 continue
-            first = len(self.rgb)
             n = len(open_source(resolved))
             self.used.append(resolved)
             chunks = [list(range(i, min(i + 16, n))) for i in range(0, n, 16)]
@@ -212,6 +147,7 @@ class FrameBank:
                 for c in chunks:
                     self._add(_load_frames(resolved, c), bar)
             bar.close()
+            self.lengths.append(len(self.rgb) - first)
             if cache is not None:
                 self._save_cached(cache, first)
         if not self.rgb:
@@ -247,34 +183,19 @@ class FrameBank:
     def __len__(self) -> int:
         return len(self.rgb)
 
+    def offsets(self) -> list[int]:
+        return list(np.cumsum([0] + self.lengths[:-1]))
+
+    def frame(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self.rgb[k], self.sparse[k], self.gt[k]
+
     def batch(self, rng: np.random.Generator, n: int, crop: tuple[int, int] | None, drop: float = 0.3,
               sparse_aug: "SparseAugment | None" = None, misalign: float = 0.0
               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """A random batch of (optionally cropped, flipped) frames. Without `sparse_aug` the stored sparse map loses
         a random share (up to `drop`) of its points; with it, each sample gets its own density and pattern.
         `misalign` > 0 shifts (and sometimes blurs) each colour image against its depth (misregister)."""
-        idx = rng.integers(0, len(self), n)
-        rgbs, sps, gts = [], [], []
-        for i in idx:
-            rgb, sp, gt = self.rgb[i], self.sparse[i], self.gt[i]
-            if crop is not None:
-                y = rng.integers(0, rgb.shape[0] - crop[0] + 1)
-                x = rng.integers(0, rgb.shape[1] - crop[1] + 1)
-                sl = (slice(y, y + crop[0]), slice(x, x + crop[1]))
-                rgb, sp, gt = rgb[sl], sp[sl], gt[sl]
-            if rng.random() < 0.5:
-                rgb, sp, gt = rgb[:, ::-1], sp[:, ::-1], gt[:, ::-1]
-            if sparse_aug is not None:
-                sp = sparse_aug(rgb, gt, rng)  # the sensor's points come from the true image, before misalignment
-            else:
-                sp = sp * (rng.random(sp.shape) >= rng.uniform(0, drop))  # density augmentation
-            if misalign > 0:
-                rgb = misregister(rgb, rng, misalign)
-            rgbs.append(rgb)
-            sps.append(sp)
-            gts.append(gt)
-        rgb_t, sp_t = to_tensors(np.ascontiguousarray(np.stack(rgbs)), np.ascontiguousarray(np.stack(sps)))
-        return rgb_t, sp_t, torch.as_tensor(np.ascontiguousarray(np.stack(gts)))[:, None]
+        return draw_batch(self, rng, BatchRecipe(n, crop, 0, 0, sparse_aug, misalign, drop=drop))
 
 
 def evaluate(model: ContractNet, bank: FrameBank, image: str = "real", sparse: str = "real") -> dict[str, float]:
@@ -293,15 +214,33 @@ def evaluate(model: ContractNet, bank: FrameBank, image: str = "real", sparse: s
 @torch.no_grad()
 def _evaluate(model: ContractNet, bank: FrameBank, image: str, sparse: str) -> dict[str, float]:
     p = model.profile
+    device = next(model.parameters()).device
     rows = []
     for rgb, sp, gt in zip(bank.rgb, bank.sparse, bank.gt):
-        x, z = to_tensors(rgb, sp)
+        x, z = to_tensors(rgb, sp, device)
         if image == "null":
             x = model.null_image(x)
         if sparse == "null":
             z = torch.zeros_like(z)
-        rows.append(depth_metrics(model(x, z)[0, 0].numpy(), gt, p.eval_min, p.eval_max, p.bottom_crop))
+        rows.append(depth_metrics(model(x, z)[0, 0].float().cpu().numpy(), gt, p.eval_min, p.eval_max,
+                                  p.bottom_crop))
     return mean_metrics(rows)
+
+
+class StopTraining(Exception):
+    """Raised after the checkpoint `stop_after` names: the run ends there and the same command resumes it."""
+
+
+@dataclass
+class StageRun:
+    """What every stage of one run shares: where it runs, its data, its hooks."""
+
+    place: Place
+    workers: int = 0
+    progress: bool = True
+    stop_after: tuple[str, int] | None = None  # (stage, epoch)
+    on_step: Callable[[str, int, float], None] | None = None  # (stage, step in the stage, loss): tests, probes
+    steps_left: int = 0  # steps of the stages after this one (for the ETA)
 
 
 class Stage:
@@ -311,42 +250,78 @@ class Stage:
         self.name, self.out, self.cfg, self.log = name, out, cfg, log
         self.ckpt = out / "checkpoints" / f"{name}.safetensors"
 
-    def run(self, modules: dict[str, torch.nn.Module], params: list[torch.nn.Parameter],
-            step_fn: Callable[[int], torch.Tensor], validate: Callable[[], dict[str, float]], seed: int) -> None:
+    def run(self, modules: dict[str, torch.nn.Module], params: list, step_fn: Callable[[int, tuple], torch.Tensor],
+            validate: Callable[[], dict[str, float]], seed: int, batches: StepBatches, ctx: StageRun,
+            sync_grads: bool = False) -> None:
+        """`step_fn(i, batch)`: the loss of step i on its batch (this process's share); `sync_grads`: average the
+        gradients over the processes here (modules not wrapped in DistributedDataParallel)."""
         from tqdm import tqdm
 
+        place = ctx.place
         opt = torch.optim.Adam(params, lr=self.cfg.lr)
         total = self.cfg.epochs * self.cfg.steps_per_epoch
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.5 * (1 + math.cos(math.pi * min(s, total) / total)))
+        scaler = grad_scaler(place)
+        trained = [p for g in opt.param_groups for p in g["params"]]
         start_epoch = 0
         if self.ckpt.is_file():
             tensors, meta = load_state(self.ckpt, expect={"stage": self.name})
             for mname, mod in modules.items():
                 mod.load_state_dict({k[len(mname) + 1:]: v for k, v in tensors.items() if k.startswith(mname + ".")})
             load_optimizer_tensors(opt, tensors, meta["optimizer"])
+            if scaler is not None and "scaler" in meta:
+                scaler.load_state_dict(meta["scaler"])
             start_epoch = meta["epoch"]
             sched.last_epoch = start_epoch * self.cfg.steps_per_epoch
             if start_epoch >= self.cfg.epochs:
                 return
-            print(f"stage {self.name}: resuming after epoch {start_epoch}")
+            if place.main:
+                print(f"stage {self.name}: resuming after epoch {start_epoch}")
+        spe, offset = self.cfg.steps_per_epoch, seed * 1_000_003
+        stream = step_loader(batches, range(start_epoch * spe + offset, total + offset), ctx.workers, place.device)
         for epoch in range(start_epoch, self.cfg.epochs):
             t0 = time.time()
-            bar = tqdm(range(self.cfg.steps_per_epoch), desc=f"stage {self.name} epoch {epoch + 1}/{self.cfg.epochs}")
+            bar = tqdm(range(spe), desc=f"stage {self.name} epoch {epoch + 1}/{self.cfg.epochs}", unit="step",
+                       disable=not (ctx.progress and place.main))
             losses = []
             for step in bar:
-                loss = step_fn(epoch * self.cfg.steps_per_epoch + step + seed * 1_000_003)
+                i = epoch * spe + step + offset
+                with autocast(place):
+                    loss = step_fn(i, next(stream))
                 opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
+                (scaler.scale(loss) if scaler is not None else loss).backward()
+                if sync_grads:
+                    average_gradients(place, trained)
+                if scaler is not None:
+                    scaler.step(opt)
+                    scaler.update()
+                else:
+                    opt.step()
                 sched.step()
                 losses.append(float(loss.detach()))
-                bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}")
-            val = validate()
-            self.log({"stage": self.name, "epoch": epoch + 1, "train_loss": float(np.mean(losses)),
-                      "seconds": round(time.time() - t0, 1), **{f"val_{k}": v for k, v in val.items()}})
-            tensors = {f"{n}.{k}": v for n, mod in modules.items() for k, v in mod.state_dict().items()}
-            opt_t, opt_meta = optimizer_tensors(opt)
-            save_state(self.ckpt, {**tensors, **opt_t}, {"stage": self.name, "epoch": epoch + 1, "optimizer": opt_meta})
+                if ctx.on_step is not None:
+                    ctx.on_step(self.name, epoch * spe + step, losses[-1])
+                rate = (step + 1) * batches.recipe.batch / max(time.time() - t0, 1e-9)
+                bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}", samples_s=f"{rate:.1f}")
+            seconds = time.time() - t0
+            train_loss = mean_over_ranks(place, float(np.mean(losses)))
+            if place.main:
+                val = validate()
+                left = (self.cfg.epochs - epoch - 1) * spe + ctx.steps_left
+                self.log({"stage": self.name, "epoch": epoch + 1, "train_loss": train_loss,
+                          "seconds": round(seconds, 1), "samples_per_s": round(spe * batches.recipe.batch / seconds, 2),
+                          "eta_s": round(left * seconds / spe, 1), **{f"val_{k}": v for k, v in val.items()}})
+                tensors = {f"{n}.{k}": v.detach().cpu() for n, mod in modules.items()
+                           for k, v in mod.state_dict().items()}
+                opt_t, opt_meta = optimizer_tensors(opt)
+                meta = {"stage": self.name, "epoch": epoch + 1, "optimizer": opt_meta}
+                if scaler is not None:
+                    meta["scaler"] = scaler.state_dict()
+                save_state(self.ckpt, {**tensors, **{k: v.cpu() for k, v in opt_t.items()}}, meta)
+            barrier(place)  # the others wait for rank 0's validation and checkpoint
+            if ctx.stop_after == (self.name, epoch + 1):
+                raise StopTraining(f"stopped after stage {self.name} epoch {epoch + 1} (its checkpoint is saved); "
+                                   "run the same command again to resume")
 
 
 def stage0_parameters(model: ContractNet, preset: TrainPreset) -> list:
@@ -358,9 +333,10 @@ def stage0_parameters(model: ContractNet, preset: TrainPreset) -> list:
             {"params": [p for p in model.parameters() if id(p) not in pre]}]
 
 
-def warm_start(model: torch.nn.Module, model_dir: Path) -> int:
+def warm_start(model: torch.nn.Module, model_dir: Path, every: bool = False) -> int:
     """Copy every weight of `model_dir`'s network whose name and shape match into `model` (a warm start: the new
-    modules, e.g. the propagation head, keep their initialisation). Returns how many tensors were copied."""
+    modules, e.g. the propagation head, keep their initialisation). `every`: all of them must match (the network
+    is trained on as it is). Returns how many tensors were copied."""
     from safetensors.torch import load_file
 
     path = model_dir / "model.safetensors"
@@ -370,19 +346,80 @@ def warm_start(model: torch.nn.Module, model_dir: Path) -> int:
     found = {k: v for k, v in load_file(str(path)).items() if k in own and own[k].shape == v.shape}
     if not found:
         raise KitError(f"{path}: no weight matches the preset's network (a different architecture?)")
+    if every and len(found) < len(own):
+        missing = sorted(set(own) - set(found))
+        raise KitError(f"{path}: stages without stage 0 train this network as it is, but {len(missing)} of its "
+                       f"tensors have no match there (e.g. {missing[0]}): another arch or width in [model]?")
     model.load_state_dict(found, strict=False)
     print(f"warm start: {len(found)} of {len(own)} tensors from {model_dir}")
     return len(found)
 
 
-def train(preset: TrainPreset, out: str | Path, progress: bool = True) -> dict[str, Any]:
-    """Run stages 0, a, b; write the model folder; return the figures for the model card."""
-    if preset.adapter_init not in ADAPTER_INITS:  # before an hour of stage 0, not after it
-        raise KitError(f"preset {preset.name}: adapter_init '{preset.adapter_init}' is not one of {ADAPTER_INITS}")
-    if preset.loss not in SUPERVISED_LOSSES:
-        raise KitError(f"preset {preset.name}: loss '{preset.loss}' is not one of {SUPERVISED_LOSSES}")
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+def stage_recipe(preset: TrainPreset, stage: int, sparse_aug: SparseAugment | None, weights, world: int
+                 ) -> BatchRecipe:
+    """How stage `stage` (0, 1 = a, 2 = b) draws its batches; photometric changes in the supervised stages."""
+    sampling = preset.sampling if preset.sampling != "auto" else ("per-step" if world == 1 else "per-sample")
+    return BatchRecipe(preset.batch, preset.crop, preset.seed, stage, sparse_aug, preset.misalign,
+                       photometric=stage < 2 and (preset.augment or preset.photometric), weights=weights,
+                       sampling=sampling)
+
+
+def open_frames(uris: list[str], weights: tuple[float, ...] | None, loader: str, where: str, progress: bool,
+                cache_dir: Path) -> tuple[FrameBank | LazyFrames, tuple[float, ...] | None]:
+    """The train sources as a frame store (every one opened first, so a bad URI fails before any work) and their
+    weights normalised over the sources in use. `{real}` sources are left out when the real-data folder is not
+    there, as in a checkout without ../shared."""
+    used, lengths, kept = [], [], []
+    for k, uri in enumerate(uris):
+        resolved = resolve_uri(uri)
+        if resolved is None:
+            print(f"{where}: train[{k}] skipped: the real-data folder {REAL_DATA} is not there")
+            continue
+        lengths.append(source_length(resolved, f"{where}: train[{k}]"))
+        used.append(resolved)
+        kept.append(k)
+    if not used:
+        raise KitError(f"{where}: no training frames from {uris}")
+    w = None
+    if weights is not None:
+        total = sum(weights[k] for k in kept)
+        w = tuple(weights[k] / total for k in kept)
+    if loader == "auto":
+        loader = "memory" if sum(lengths) <= MEMORY_FRAMES_MAX else "stream"
+    if loader == "memory":
+        return FrameBank(used, progress, cache_dir=cache_dir), w
+    return LazyFrames(used, lengths), w
+
+
+def check_val(uris: list[str], where: str) -> None:
+    for k, uri in enumerate(uris):
+        resolved = resolve_uri(uri)
+        if resolved is not None:
+            source_length(resolved, f"{where}: val[{k}]")
+
+
+def train(preset: TrainPreset, out: str | Path, progress: bool = True, run: Any = None,
+          stop_after: tuple[str, int] | None = None,
+          on_step: Callable[[str, int, float], None] | None = None) -> dict[str, Any] | None:
+    """Run the preset's stages (0, a, b); write the model folder; return the figures for the model card (None
+    on ranks other than 0 under torchrun). `run`: train_config.RunOptions (device, precision, loader, workers)."""
+    from . import train_dist
+    from .train_config import RunOptions, check_preset
+
+    run = run or RunOptions()
+    where = f"preset {preset.name}"
+    check_preset(preset, where)  # before an hour of stage 0, not after it
+    check_val(preset.val, where)
+    place = train_dist.start(run.device, run.precision)
+    try:
+        return _train(preset, Path(out), progress, run, place, StageRun(place, run.workers, progress, stop_after,
+                                                                      on_step))
+    finally:
+        train_dist.stop(place)
+
+
+def _train(preset: TrainPreset, out: Path, progress: bool, run: Any, place: Place, ctx: StageRun) -> dict | None:
+    where = f"preset {preset.name}"
     torch.manual_seed(preset.seed)
     t_start = time.time()
     log_path = out / "train_log.jsonl"
@@ -394,20 +431,39 @@ def train(preset: TrainPreset, out: str | Path, progress: bool = True) -> dict[s
             fh.flush()
             os.fsync(fh.fileno())
 
-    train_bank = FrameBank(preset.train, progress, cache_dir=out / "checkpoints" / "frames")
-    val_bank = FrameBank(preset.val, progress, cache_dir=out / "checkpoints" / "frames")
+    cache = out / "checkpoints" / "frames"
+    train_bank, weights = open_frames(preset.train, preset.train_weights, run.loader, where, progress and place.main,
+                                      cache)
+    if place.main:
+        out.mkdir(parents=True, exist_ok=True)
+    val_bank = FrameBank(preset.val, progress and place.main, cache_dir=cache if place.main else None)
     model = build_network(ModelConfig(profile=preset.profile, **preset.model), where=f"preset {preset.name}")
     heads = ProxyHeads(model.proxy_channels, model.cfg.proxy_hidden, model.cfg.proxy_out, model.cfg.tau)
     if preset.init:
-        warm_start(model, REPO / preset.init)
+        init_dir = resolve_path(preset.init)
+        warm_start(model, init_dir, every="0" not in preset.stages)
+        if "b" not in preset.stages and (init_dir / "proxy_heads.safetensors").is_file():
+            from safetensors.torch import load_file
+
+            heads.load_state_dict(load_file(str(init_dir / "proxy_heads.safetensors")))
     if preset.pretrained_lr > 0:
         if not hasattr(model, "load_pretrained"):
             raise KitError(f"preset {preset.name}: arch '{model.cfg.arch}' has no pretrained layers to load")
         model.load_pretrained()  # a resumed stage loads its checkpoint over them
+    model.to(place.device)
+    heads.to(place.device)
     sparse_aug = SparseAugment() if preset.augment else None
 
-    def supervised_step(stage: int) -> Callable[[int], torch.Tensor]:
-        return lambda i: supervised_step_loss(model, train_bank, preset, stage, i, sparse_aug)
+    def batches(stage: int) -> StepBatches:
+        return StepBatches(train_bank, stage_recipe(preset, stage, sparse_aug, weights, place.world), place.rank,
+                           place.world)
+
+    def steps_of(*names: str) -> int:
+        cfgs = {"0": preset.stage0, "a": preset.stage_a, "b": preset.stage_b}
+        return sum(cfgs[n].epochs * cfgs[n].steps_per_epoch for n in names if n in preset.stages)
+
+    def supervised_step(net: torch.nn.Module) -> Callable[[int, tuple], torch.Tensor]:
+        return lambda i, batch: supervised_batch_loss(net, batch, preset.loss)
 
     def validate() -> dict[str, float]:
         """Validation MAE/RMSE, and the MAE with the null image: the gap says how much the image is used."""
@@ -416,42 +472,75 @@ def train(preset: TrainPreset, out: str | Path, progress: bool = True) -> dict[s
         return val
 
     # stage 0: the backbone, with the adaptation layer bypassed (m_φ is inserted after pretraining)
-    real_adapter = model.adapter
-    model.adapter = torch.nn.Identity()
-    model.train()
-    backbone = stage0_parameters(model, preset)
-    Stage("0", out, preset.stage0, log).run({"model": model}, backbone, supervised_step(0), validate,
-                                           preset.seed)
-    model.adapter = real_adapter
-    if preset.adapter_init == "identity":
+    if "0" in preset.stages:
+        real_adapter = model.adapter
+        model.adapter = torch.nn.Identity()
+        model.train()
+        backbone = stage0_parameters(model, preset)
+        ctx.steps_left = steps_of("a", "b")
+        Stage("0", out, preset.stage0, log).run({"model": model}, backbone, supervised_step(wrap(place, model)),
+                                               validate, preset.seed, batches(0), ctx)
+        model.adapter = real_adapter
+    if preset.adapter_init == "identity" and "a" in preset.stages:
         init_identity(model.adapter)  # stage a starts at stage 0's accuracy (a resumed stage a loads over this)
 
     # stage a: only m_φ, the rest frozen (BatchNorm in eval mode)
     model.eval()
     model.requires_grad_(False)
-    model.adapter.requires_grad_(True)
-    model.adapter.train()
-    Stage("a", out, preset.stage_a, log).run({"model": model}, list(model.adapter.parameters()), supervised_step(1),
-                                             validate, preset.seed)
+    if "a" in preset.stages:
+        model.adapter.requires_grad_(True)
+        model.adapter.train()
+        ctx.steps_left = steps_of("b")
+        Stage("a", out, preset.stage_a, log).run({"model": model}, list(model.adapter.parameters()),
+                                                 supervised_step(wrap(place, model)), validate, preset.seed,
+                                                 batches(1), ctx)
     model.requires_grad_(False)
     model.eval()
 
-    # stage b: proxy heads, BYOL between the null-image (online) and real-image (target) features. The target
-    # projector keeps its own BatchNorm statistics (it sees real-image features, the online projector null-image
-    # ones); its EMA rate follows BYOL's cosine schedule from τ0 to 1, with τ0 chosen so that the target moves
-    # well away from its initial weights over the steps actually run (their weight in it ends near e^-3).
+    ema = None
+    if "b" in preset.stages:
+        ema = train_heads(preset, model, heads, val_bank, out, log, batches(2), ctx)
+    heads.eval()
+    model.eval()
+    if not place.main:
+        return None
+    val = evaluate(model, val_bank)
+    trained_heads = "b" in preset.stages or preset.init is not None
+    with on_cpu(place, model, heads):
+        proxy_val = {"proxy_loss": proxy_loss(model, heads, val_bank)} if trained_heads else None
+    figures = {"preset": asdict(preset), "train_frames": len(train_bank), "val_frames": len(val_bank),
+               "sources_used": train_bank.used, "val_sources_used": val_bank.used,
+               "train_frames_per_source": [int(n) for n in np.diff(train_bank.offsets() + [len(train_bank)])],
+               "train_weights": list(weights) if weights is not None else None,
+               "loader": type(train_bank).__name__, "workers": ctx.workers, **place.describe(),
+               "val": val, "val_null_image": evaluate(model, val_bank, image="null"),
+               "proxy_val": proxy_val, "target_ema": ema,
+               "pretrained": model.pretrained_source() if preset.pretrained_lr > 0 else None,
+               "train_seconds": round(sum(r.get("seconds", 0.0) for r in _read_log(log_path)), 1),
+               "wall_seconds_this_run": round(time.time() - t_start, 1)}
+    model.cpu()
+    heads.cpu()
+    save_model(model, heads if trained_heads else None, out, {"train_summary.json": json.dumps(figures, indent=2)})
+    return figures
+
+
+def train_heads(preset: TrainPreset, model: ContractNet, heads: ProxyHeads, val_bank: FrameBank, out: Path,
+                log: Callable[[dict], None], batches: StepBatches, ctx: StageRun) -> dict[str, Any]:
+    """Stage b: proxy heads, BYOL between the null-image (online) and real-image (target) features. The target
+    projector keeps its own BatchNorm statistics (it sees real-image features, the online projector null-image
+    ones); its EMA rate follows BYOL's cosine schedule from τ0 to 1, with τ0 chosen so that the target moves
+    well away from its initial weights over the steps actually run (their weight in it ends near e^-3)."""
     steps_b = preset.stage_b.epochs * preset.stage_b.steps_per_epoch
     tau0 = ema_base_rate(model.cfg.tau, steps_b)
     target_init = [p.detach().clone() for p in heads.target_projector.parameters()]
 
-    def byol_step(i: int) -> torch.Tensor:
+    def byol_step(i: int, batch: tuple) -> torch.Tensor:
         k = i - preset.seed * 1_000_003  # the step within the stage (Stage.run's numbering)
         heads.tau = ema_rate(tau0, k, steps_b)
         if k > 0:
             heads.update_target()  # the EMA follows the previous optimiser step
         heads.train()
-        rgb, sp, _gt = train_bank.batch(step_random(preset.seed, 2, i)[0], preset.batch, preset.crop,
-                                        sparse_aug=sparse_aug, misalign=preset.misalign)
+        rgb, sp, _gt = batch  # the stage's batch of step i (train_data.StepBatches, stream key 2)
         with torch.no_grad():
             f = model.encode(rgb, sp)
             e = model.proxy_feature(model.adapt(f.image), f)
@@ -460,23 +549,23 @@ def train(preset: TrainPreset, out: str | Path, progress: bool = True) -> dict[s
             q = heads.target(e)
         return loss_proxy(heads.online(e0), q)
 
+    def validate() -> dict[str, float]:
+        with on_cpu(ctx.place, model, heads):
+            return {"proxy_loss": proxy_loss(model, heads, val_bank)}
+
     params_b = list(heads.projector.parameters()) + list(heads.predictor.parameters())
-    Stage("b", out, preset.stage_b, log).run({"heads": heads}, params_b, byol_step,
-                                             lambda: {"proxy_loss": proxy_loss(model, heads, val_bank)}, preset.seed)
-    moved = target_movement(target_init, list(heads.target_projector.parameters()))
-    ema = {"tau0": tau0, "steps": steps_b, "init_weight_left": init_weight_left(tau0, steps_b), **moved}
-    heads.eval()
-    model.eval()
-    val = evaluate(model, val_bank)
-    figures = {"preset": asdict(preset), "train_frames": len(train_bank), "val_frames": len(val_bank),
-               "sources_used": train_bank.used, "val_sources_used": val_bank.used,
-               "val": val, "val_null_image": evaluate(model, val_bank, image="null"),
-               "proxy_val": {"proxy_loss": proxy_loss(model, heads, val_bank)}, "target_ema": ema,
-               "pretrained": model.pretrained_source() if preset.pretrained_lr > 0 else None,
-               "train_seconds": round(sum(r.get("seconds", 0.0) for r in _read_log(log_path)), 1),
-               "wall_seconds_this_run": round(time.time() - t_start, 1)}
-    save_model(model, heads, out, {"train_summary.json": json.dumps(figures, indent=2)})
-    return figures
+    ctx.steps_left = 0
+    Stage("b", out, preset.stage_b, log).run({"heads": heads}, params_b, byol_step, validate, preset.seed, batches,
+                                             ctx, sync_grads=True)
+    moved = target_movement([t.to(ctx.place.device) for t in target_init],
+                            list(heads.target_projector.parameters()))
+    return {"tau0": tau0, "steps": steps_b, "init_weight_left": init_weight_left(tau0, steps_b), **moved}
+
+
+def supervised_batch_loss(model: torch.nn.Module, batch: tuple, loss: str) -> torch.Tensor:
+    """A supervised step's loss on its batch (the loss in fp32 under mixed precision)."""
+    rgb, sp, gt = batch
+    return supervised_loss(model(rgb, sp).float(), gt, loss)
 
 
 def supervised_step_loss(model: ContractNet, bank: FrameBank, preset: TrainPreset, stage: int, step: int,
@@ -484,17 +573,8 @@ def supervised_step_loss(model: ContractNet, bank: FrameBank, preset: TrainPrese
     """One supervised step's loss: the step's batch (crops, flips, the preset's colour augmentation) through the
     model, against the ground truth with the preset's loss."""
     rng, gen = step_random(preset.seed, stage, step)
-    rgb, sp, gt = bank.batch(rng, preset.batch, preset.crop, sparse_aug=sparse_aug, misalign=preset.misalign)
-    if preset.augment or preset.photometric:
-        rgb = photometric(rgb, gen)
-    return supervised_loss(model(rgb, sp), gt, preset.loss)
-
-
-def step_random(seed: int, stage: int, step: int) -> tuple[np.random.Generator, torch.Generator]:
-    """The random streams of one training step, a function of (seed, stage, step) alone: a resumed stage draws the
-    batches the uninterrupted run would have drawn, never its first epoch's again."""
-    rng = np.random.default_rng([seed, stage, step])
-    return rng, torch.Generator().manual_seed(int(rng.integers(2**62)))
+    recipe = stage_recipe(preset, stage, sparse_aug, None, 1)
+    return supervised_batch_loss(model, draw_batch(bank, rng, recipe, gen), preset.loss)
 
 
 def _read_log(path: Path) -> list[dict]:
@@ -540,7 +620,17 @@ def target_movement(before: list[torch.Tensor], after: list[torch.Tensor]) -> di
     return {"target_rel_change": math.sqrt(diff / max(norm, 1e-12))}
 
 
+def load_presets() -> dict[str, TrainPreset]:
+    """The shipped presets: the config files in export/presets (package data)."""
+    from .train_config import load_config, preset_names, preset_path
+
+    return {name: load_config(preset_path(name))[0] for name in preset_names()}
+
+
 def get_preset(name: str, **overrides: Any) -> TrainPreset:
     if name not in PRESETS:
         raise KitError(f"unknown preset '{name}' (known: {', '.join(PRESETS)})")
     return replace(PRESETS[name], **{k: v for k, v in overrides.items() if v is not None})
+
+
+PRESETS: dict[str, TrainPreset] = load_presets()
