@@ -79,6 +79,8 @@ def from_dict(data: dict[str, Any], where: str) -> tuple[Any, RunOptions]:
                 kw["train_weights"] = weights
         else:
             kw[f.name] = _value(val, getattr(defaults, f.name), where, f.name)
+    if "init" in kw and "model" not in kw:  # the network is the init folder's own
+        kw["model"] = init_model_config(kw["init"], f"{where}: init")
     run = _dataclass(RunOptions, data.get("run", {}), where, "run", RunOptions())
     preset = replace(defaults, **kw)
     check_preset(preset, where)
@@ -213,6 +215,12 @@ def check_preset(preset: Any, where: str) -> None:
     if "0" not in preset.stages and not preset.init:
         raise KitError(f"{where}: stages {list(preset.stages)} skip stage 0, so they need init = a model folder")
     network_class(preset.model.get("arch", "edgedc"), where=f"{where}: model.arch")
+    if preset.init:
+        from .train import resolve_path
+
+        folder = resolve_path(preset.init)
+        if not (folder / "model.safetensors").is_file():
+            raise KitError(f"{where}: init '{preset.init}': {folder} is not a model folder (no model.safetensors)")
 
 
 def check_run(run: RunOptions, where: str) -> None:
@@ -244,6 +252,8 @@ def init_model_config(init: str, where: str) -> dict[str, Any]:
     except ValueError as exc:
         raise KitError(f"{cfg}: not a model config ({exc})") from None
     d.pop("profile", None)
+    if "dilations" in d:
+        d["dilations"] = tuple(d["dilations"])
     return d
 
 

@@ -112,3 +112,63 @@ def test_step_random_depends_on_seed_stage_and_step_only():
     draw = lambda *key: step_random(*key)[0].integers(0, 1 << 30, 4).tolist()  # noqa: E731
     assert draw(0, 0, 7) == draw(0, 0, 7)
     assert len({str(draw(0, 0, 7)), str(draw(0, 0, 8)), str(draw(0, 1, 7)), str(draw(1, 0, 7))}) == 4
+
+
+# Today's figures of the tiny preset (recorded with the in-memory bank before presets became config files and
+# batches came from a DataLoader): stage 0 and a epoch losses, the weights after them, and stage b's heads.
+TINY_REFERENCE = {
+    "losses": [["0", 1, 0.5230200022459031], ["0", 2, 0.439293172955513], ["0", 3, 0.4166567325592041],
+               ["a", 1, 0.47449401021003723]],
+    "model_sha": "881d9dba06649fb878370918a4dda6fe5c6694975d4b62400af539ef1548a320",
+    "stage_b_loss": 1.7754511535167694,
+    "heads_sha": "ec6687b91217b4848fa38b28aad6154051ca36e5048d725b6ad037e85fe82afd",
+}
+
+
+@pytest.fixture
+def one_thread():
+    """The reference figures were recorded on one torch thread (reductions split over threads round otherwise)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.mark.parametrize("loader,workers", [("memory", 0), ("stream", 2)])
+def test_tiny_preset_is_bit_equal_through_the_config_path(tmp_path, loader, workers, one_thread):
+    """The preset file, read by the config path, trains exactly what the Python preset trained: the same epoch
+    losses and the same weights, from the in-memory bank and from DataLoader workers reading the sources."""
+    from proxytta_edge.export.archs import weights_sha256
+    from proxytta_edge.export.train_config import RunOptions, load_config, preset_path
+
+    preset, run = load_config(preset_path("tiny"))
+    train(preset, tmp_path / "m", progress=False, run=RunOptions(loader=loader, workers=workers))
+    log = [json.loads(line) for line in (tmp_path / "m" / "train_log.jsonl").read_text().splitlines()]
+    assert [[r["stage"], r["epoch"], r["train_loss"]] for r in log if r["stage"] != "b"] == TINY_REFERENCE["losses"]
+    model, heads = load_model(tmp_path / "m")
+    assert weights_sha256(model) == TINY_REFERENCE["model_sha"]
+    # stage b pins the proxy heads' recipe too: a deliberate change of stage b updates these two figures
+    assert [r["train_loss"] for r in log if r["stage"] == "b"] == [TINY_REFERENCE["stage_b_loss"]]
+    assert weights_sha256(heads) == TINY_REFERENCE["heads_sha"]
+
+
+def test_smoke_preset_first_steps_are_bit_equal_streaming(tmp_path, one_thread):
+    """The smoke preset (guided EdgeDC, 240×320 with 128×160 crops, sparse-pattern and photometric augmentation,
+    synthetic + 7-Scenes) streamed from its sources: its first three stage-0 losses are those of the in-memory
+    bank before the change (which first loaded all 450 frames; streaming reads the 24 the steps use)."""
+    from proxytta_edge.export.train import REAL_DATA, StopTraining
+    from proxytta_edge.export.train_config import RunOptions
+
+    if not REAL_DATA.is_dir():
+        pytest.skip("needs the shared real-data folder (7-Scenes)")
+    losses = []
+
+    def first_steps(stage, step, loss):
+        losses.append(loss)
+        if len(losses) == 3:
+            raise StopTraining("enough")
+
+    with pytest.raises(StopTraining):
+        train(get_preset("smoke"), tmp_path / "m", progress=False, run=RunOptions(loader="stream"),
+              on_step=first_steps)
+    assert losses == [1.1352816820144653, 0.62080317735672, 0.3820245563983917]
