@@ -112,6 +112,18 @@ def _augmentation(pre: dict[str, Any]) -> str:
     return "augmentation off"
 
 
+def _where_trained(summary: dict[str, Any]) -> str:
+    """The device, world size and precision the summary records (older summaries: this machine's CPU)."""
+    cpu = platform.processor() or platform.machine()
+    if "device" not in summary:
+        return f"on this machine ({cpu}, 2 cores shared with other work, 1 training thread)"
+    world = summary.get("world_size", 1)
+    procs = f"{world} processes (torchrun)" if world > 1 else "1 process"
+    dev = summary.get("device_name", "cpu") if summary["device"] == "cuda" else f"the CPU ({cpu})"
+    loader = f"{summary.get('loader', '?')} loader, {summary.get('workers', 0)} workers"
+    return f"on {dev}, {procs}, {summary.get('precision', 'fp32')}, {loader}"
+
+
 def write_card(out_dir: Path, command: str, summary: dict[str, Any], figures: dict[str, Any],
                arch_name: str = "EdgeDC", minutes: float | None = None) -> str:
     pre = summary["preset"]
@@ -121,8 +133,8 @@ def write_card(out_dir: Path, command: str, summary: dict[str, Any], figures: di
              f"profile `{pre['profile']}`, config {json.dumps(pre['model'])}.", "",
              "## How it was made", "", f"    {command}", "",
              f"Seed {pre['seed']}, {summary['train_frames']} training frames, {summary['val_frames']} validation frames, "
-             f"{minutes:.1f} min on this machine ({platform.processor() or platform.machine()}, 2 cores shared with "
-             f"other work, 1 training thread). Stage 0 {pre['stage0']['epochs']}×{pre['stage0']['steps_per_epoch']} steps, "
+             f"{minutes:.1f} min {_where_trained(summary)}. "
+             f"Stage 0 {pre['stage0']['epochs']}×{pre['stage0']['steps_per_epoch']} steps, "
              f"stage a {pre['stage_a']['epochs']}×{pre['stage_a']['steps_per_epoch']}, "
              f"stage b {pre['stage_b']['epochs']}×{pre['stage_b']['steps_per_epoch']}, batch {pre['batch']}, "
              f"crops {pre['crop']}, stage 0 loss {LOSS_NAMES[pre.get('loss', 'l1l2')]}, "
@@ -135,9 +147,12 @@ def write_card(out_dir: Path, command: str, summary: dict[str, Any], figures: di
                   f"{pre['pretrained_lr']:g} (the other layers at {pre['stage0']['lr']:g}): these weights are the "
                   "kit's own training output; the pretrained tensors are not part of it.", ""]
     lines += ["## Data", ""]
-    for uri in summary["sources_used"]:
+    counts = summary.get("train_frames_per_source") or [None] * len(summary["sources_used"])
+    weights = summary.get("train_weights") or [None] * len(summary["sources_used"])
+    for uri, n, wgt in zip(summary["sources_used"], counts, weights):
         scheme = uri.split(":", 1)[0]
-        lines.append(f"- `{uri}` — {LICENSES.get(scheme, '')}")
+        share = (f" ({n} frames" + (f", weight {wgt:.2f}" if wgt is not None else "") + ")") if n is not None else ""
+        lines.append(f"- `{uri}`{share} — {LICENSES.get(scheme, '')}")
     lines += ["", "Targets (never trained on): TUM fr1/desk, TUM fr1/rpy (late part) and NYU v2, sparse input sampled "
               "from the dense depth with `harris` (0.5 % of pixels), 240×320, evaluated on 0.2–5 m.", "",
               "## Figures (no adaptation), mm and 1/km", "",

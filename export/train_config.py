@@ -58,7 +58,7 @@ def load_config(path: str | Path) -> tuple[Any, RunOptions]:
 
 def from_dict(data: dict[str, Any], where: str) -> tuple[Any, RunOptions]:
     from .model import ModelConfig
-    from .train import StageConfig, TrainPreset
+    from .train_recipe import StageConfig, TrainPreset
 
     defaults = TrainPreset(name=Path(where).stem)
     known = {f.name for f in fields(TrainPreset)} | {"run"}
@@ -193,7 +193,7 @@ def check_preset(preset: Any, where: str) -> None:
     """The values a config can get wrong, refused before the first step (not after an hour of stage 0)."""
     from .archs import network_class
     from .losses import SUPERVISED_LOSSES
-    from .train import ADAPTER_INITS
+    from .train_recipe import ADAPTER_INITS
     from .train_data import SAMPLINGS
 
     if preset.adapter_init not in ADAPTER_INITS:
@@ -216,7 +216,7 @@ def check_preset(preset: Any, where: str) -> None:
         raise KitError(f"{where}: stages {list(preset.stages)} skip stage 0, so they need init = a model folder")
     network_class(preset.model.get("arch", "edgedc"), where=f"{where}: model.arch")
     if preset.init:
-        from .train import resolve_path
+        from .train_recipe import resolve_path
 
         folder = resolve_path(preset.init)
         if not (folder / "model.safetensors").is_file():
@@ -240,7 +240,7 @@ def init_model_config(init: str, where: str) -> dict[str, Any]:
     """The [model] table of an init model folder (its config.json), for a config that names no network."""
     import json
 
-    from .train import resolve_path
+    from .train_recipe import resolve_path
 
     folder = resolve_path(init)
     cfg = folder / "config.json"

@@ -44,7 +44,7 @@ def test_train_config_on_a_recording_end_to_end(tmp_path, capsys, fmt):
     cfg.write_text(CONFIG.format(train=uri, val=uri + ("&" if "?" in uri else "?") + "frames=0:4"))
     assert main(["train", "--config", str(cfg), "--out", str(tmp_path / "m"), "--no-card", "--threads", "1"]) == 0
     summary = json.loads((tmp_path / "m" / "train_summary.json").read_text())
-    assert summary["loader"] == "LazyFrames" and summary["train_frames_per_source"] == [12, 8]
+    assert summary["loader"] == "stream" and summary["train_frames_per_source"] == [12, 8]
     assert summary["train_weights"] == [0.7, 0.3] and summary["world_size"] == 1 and summary["device"] == "cpu"
     assert summary["val_frames"] == 4 and summary["val"]["mae_mm"] > 0
     log = [json.loads(line) for line in (tmp_path / "m" / "train_log.jsonl").read_text().splitlines()]
