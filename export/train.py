@@ -54,7 +54,7 @@ class FrameBank:
     def __init__(self, uris: list[str], progress: bool = True, workers: int | None = None,
                  cache_dir: str | Path | None = None):
         """`cache_dir`: keep each source's frames there (safetensors, one file per URI), so a resumed training
-        run does not render and sparse-sample them again (minutes for a few thousand frames on 2 cores)."""
+        run does not render and sparse-sample them again."""
         from concurrent.futures import ProcessPoolExecutor
 
         from tqdm import tqdm
