@@ -157,8 +157,9 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_card:
         model, heads = load_model(out)
         figures = measure(model, FrameBank(preset.val, progress=False), heads)
+        source = f"--config {args.config}" if args.config else f"--preset {args.preset or 'default'}"
         command = "proxytta " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[0].endswith("proxytta") \
-            else f"proxytta train --{'config ' + args.config if args.config else 'preset ' + (args.preset or 'default')} --out {args.out}"
+            else f"proxytta train {source} --out {args.out}"
         print(write_card(out, command, summary, figures, arch_name=type(model).__name__))
     print(f"next: proxytta export --model {out} --height {preset.size[0]} --width {preset.size[1]} "
           f"--out bundles/{out.name}")

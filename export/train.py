@@ -218,49 +218,53 @@ class Stage:
                 print(f"stage {self.name}: resuming after epoch {start_epoch}")
         spe, offset = self.cfg.steps_per_epoch, seed * 1_000_003
         stream = step_loader(batches, range(start_epoch * spe + offset, total + offset), ctx.workers, place.device)
-        for epoch in range(start_epoch, self.cfg.epochs):
-            t0 = time.time()
-            bar = tqdm(range(spe), desc=f"stage {self.name} epoch {epoch + 1}/{self.cfg.epochs}", unit="step",
-                       disable=not (ctx.progress and place.main))
-            losses = []
-            for step in bar:
-                i = epoch * spe + step + offset
-                with autocast(place):
-                    loss = step_fn(i, next(stream))
-                opt.zero_grad(set_to_none=True)
-                (scaler.scale(loss) if scaler is not None else loss).backward()
-                if sync_grads:
-                    average_gradients(place, trained)
-                if scaler is not None:
-                    scaler.step(opt)
-                    scaler.update()
-                else:
-                    opt.step()
-                sched.step()
-                losses.append(float(loss.detach()))
-                if ctx.on_step is not None:
-                    ctx.on_step(self.name, epoch * spe + step, losses[-1])
-                rate = (step + 1) * batches.recipe.batch / max(time.time() - t0, 1e-9)
-                bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}", samples_s=f"{rate:.1f}")
-            seconds = time.time() - t0
-            train_loss = mean_over_ranks(place, float(np.mean(losses)))
-            if place.main:
-                val = validate()
-                left = (self.cfg.epochs - epoch - 1) * spe + ctx.steps_left
-                self.log({"stage": self.name, "epoch": epoch + 1, "train_loss": train_loss,
-                          "seconds": round(seconds, 1), "samples_per_s": round(spe * batches.recipe.batch / seconds, 2),
-                          "eta_s": round(left * seconds / spe, 1), **{f"val_{k}": v for k, v in val.items()}})
-                tensors = {f"{n}.{k}": v.detach().cpu() for n, mod in modules.items()
-                           for k, v in mod.state_dict().items()}
-                opt_t, opt_meta = optimizer_tensors(opt)
-                meta = {"stage": self.name, "epoch": epoch + 1, "optimizer": opt_meta}
-                if scaler is not None:
-                    meta["scaler"] = scaler.state_dict()
-                save_state(self.ckpt, {**tensors, **{k: v.cpu() for k, v in opt_t.items()}}, meta)
-            barrier(place)  # the others wait for rank 0's validation and checkpoint
-            if ctx.stop_after == (self.name, epoch + 1):
-                raise StopTraining(f"stopped after stage {self.name} epoch {epoch + 1} (its checkpoint is saved); "
-                                   "run the same command again to resume")
+        try:
+            for epoch in range(start_epoch, self.cfg.epochs):
+                t0 = time.time()
+                bar = tqdm(range(spe), desc=f"stage {self.name} epoch {epoch + 1}/{self.cfg.epochs}", unit="step",
+                           disable=not (ctx.progress and place.main))
+                losses = []
+                for step in bar:
+                    i = epoch * spe + step + offset
+                    with autocast(place):
+                        loss = step_fn(i, next(stream))
+                    opt.zero_grad(set_to_none=True)
+                    (scaler.scale(loss) if scaler is not None else loss).backward()
+                    if sync_grads:
+                        average_gradients(place, trained)
+                    if scaler is not None:
+                        scaler.step(opt)
+                        scaler.update()
+                    else:
+                        opt.step()
+                    sched.step()
+                    losses.append(float(loss.detach()))
+                    if ctx.on_step is not None:
+                        ctx.on_step(self.name, epoch * spe + step, losses[-1])
+                    rate = (step + 1) * batches.recipe.batch / max(time.time() - t0, 1e-9)
+                    bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}", samples_s=f"{rate:.1f}")
+                seconds = time.time() - t0
+                train_loss = mean_over_ranks(place, float(np.mean(losses)))
+                if place.main:
+                    val = validate()
+                    left = (self.cfg.epochs - epoch - 1) * spe + ctx.steps_left
+                    self.log({"stage": self.name, "epoch": epoch + 1, "train_loss": train_loss,
+                              "seconds": round(seconds, 1),
+                              "samples_per_s": round(spe * batches.recipe.batch / seconds, 2),
+                              "eta_s": round(left * seconds / spe, 1), **{f"val_{k}": v for k, v in val.items()}})
+                    tensors = {f"{n}.{k}": v.detach().cpu() for n, mod in modules.items()
+                               for k, v in mod.state_dict().items()}
+                    opt_t, opt_meta = optimizer_tensors(opt)
+                    meta = {"stage": self.name, "epoch": epoch + 1, "optimizer": opt_meta}
+                    if scaler is not None:
+                        meta["scaler"] = scaler.state_dict()
+                    save_state(self.ckpt, {**tensors, **{k: v.cpu() for k, v in opt_t.items()}}, meta)
+                barrier(place)  # the others wait for rank 0's validation and checkpoint
+                if ctx.stop_after == (self.name, epoch + 1):
+                    raise StopTraining(f"stopped after stage {self.name} epoch {epoch + 1} (its checkpoint is saved); "
+                                       "run the same command again to resume")
+        finally:
+            stream.close()  # the loader's workers end with the stage, also when it is stopped
 
 
 def stage0_parameters(model: ContractNet, preset: TrainPreset) -> list:
@@ -451,7 +455,8 @@ def _train(preset: TrainPreset, out: Path, progress: bool, run: Any, place: Plac
                "sources_used": train_bank.used, "val_sources_used": val_bank.used,
                "train_frames_per_source": [int(n) for n in np.diff(train_bank.offsets() + [len(train_bank)])],
                "train_weights": list(weights) if weights is not None else None,
-               "loader": "memory" if isinstance(train_bank, FrameBank) else "stream", "workers": ctx.workers, **place.describe(),
+               "loader": "memory" if isinstance(train_bank, FrameBank) else "stream", "workers": ctx.workers,
+               **place.describe(),
                "val": val, "val_null_image": evaluate(model, val_bank, image="null"),
                "proxy_val": proxy_val, "target_ema": ema,
                "pretrained": model.pretrained_source() if preset.pretrained_lr > 0 else None,

@@ -172,3 +172,18 @@ def test_smoke_preset_first_steps_are_bit_equal_streaming(tmp_path, one_thread):
         train(get_preset("smoke"), tmp_path / "m", progress=False, run=RunOptions(loader="stream"),
               on_step=first_steps)
     assert losses == [1.1352816820144653, 0.62080317735672, 0.3820245563983917]
+
+
+def test_stop_after_a_checkpoint_then_resume_gives_the_reference_weights(tmp_path, one_thread, capsys):
+    """`--stop-after 0:1` ends the run after stage 0's first checkpoint (a time-limited job); the same command
+    again resumes it, and the weights are the uninterrupted preset's."""
+    from proxytta_edge.cli import main
+    from proxytta_edge.export.archs import weights_sha256
+
+    args = ["train", "--preset", "tiny", "--out", str(tmp_path / "m"), "--no-card"]
+    assert main(args + ["--stop-after", "0:1"]) == 0
+    assert "stopped after stage 0 epoch 1" in capsys.readouterr().out
+    assert not (tmp_path / "m" / "model.safetensors").exists()
+    assert main(args) == 0
+    assert "resuming after epoch 1" in capsys.readouterr().out
+    assert weights_sha256(load_model(tmp_path / "m")[0]) == TINY_REFERENCE["model_sha"]
