@@ -194,16 +194,16 @@ class StepBatches(torch.utils.data.Dataset):
         return 2**62
 
 
-def _worker_init(_: int) -> None:
-    import cv2
-
-    cv2.setNumThreads(1)  # a worker per core already; OpenCV's own pool would oversubscribe them
-
-
 def step_loader(batches: StepBatches, steps: range, workers: int, device: torch.device) -> Iterator:
     """The batches of `steps` in order, made by `workers` DataLoader processes (0: in this process), on `device`."""
+    if workers:
+        import cv2
+
+        # OpenCV's thread pool does not survive a fork: a worker forked while it exists hangs in its first cv2
+        # call. One thread here (before the fork) leaves no pool behind; the workers are the parallelism.
+        cv2.setNumThreads(1)
     loader = torch.utils.data.DataLoader(
-        batches, batch_size=None, sampler=steps, num_workers=workers, worker_init_fn=_worker_init if workers else None,
-        pin_memory=device.type == "cuda", prefetch_factor=4 if workers else None)
+        batches, batch_size=None, sampler=steps, num_workers=workers, pin_memory=device.type == "cuda",
+        prefetch_factor=4 if workers else None)
     for rgb, sp, gt in loader:
         yield (rgb.to(device, non_blocking=True), sp.to(device, non_blocking=True), gt.to(device, non_blocking=True))

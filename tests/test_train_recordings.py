@@ -76,3 +76,31 @@ def test_stages_a_b_on_an_init_model_export_and_verify(tmp_path, capsys):
     assert main(["train", "--preset", "tiny", "--init", str(base), "--arch", "msgchn", "--stages", "a,b",
                  "--out", str(tmp_path / "bad"), "--no-card"]) == 1
     assert "have no match there" in capsys.readouterr().err
+
+
+FORK_SCRIPT = """
+import sys
+import cv2
+import numpy as np
+cv2.setNumThreads(4)
+img = (np.random.rand(1200, 1600, 3) * 255).astype(np.uint8)
+for _ in range(5):  # OpenCV's thread pool now exists in the trainer
+    cv2.warpAffine(img, np.float32([[1, 0, 0.5], [0, 1, 0.5]]), (1600, 1200))
+    cv2.GaussianBlur(img, (31, 31), 5)
+from proxytta_edge.export.train import get_preset, train
+from proxytta_edge.export.train_config import RunOptions
+preset = get_preset("tiny", augment=True, misalign=1.0, stages=("0",))
+train(preset, sys.argv[1], progress=False, run=RunOptions(loader="stream", workers=1))
+print("done")
+"""
+
+
+def test_loader_workers_start_after_the_trainer_used_opencv_threads(tmp_path):
+    """Workers are forked: a trainer that used OpenCV's thread pool (augmentation in the trainer, a probe, a test
+    before) must still get batches from them, not a worker hung in its first cv2 call."""
+    import subprocess
+    import sys
+
+    res = subprocess.run([sys.executable, "-c", FORK_SCRIPT, str(tmp_path / "m")], capture_output=True, text=True,
+                         timeout=120)
+    assert res.returncode == 0 and "done" in res.stdout, res.stderr[-2000:]

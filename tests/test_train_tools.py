@@ -32,4 +32,4 @@ def test_train_throughput_prints_samples_per_second(tmp_path, capsys):
                       "--scratch", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     rows = [line for line in out.splitlines() if line.startswith("| 1 |")]
-    assert len(rows) == 2 and all(float(r.split("|")[3]) > 0 for r in rows)
+    assert len(rows) == 2 and all(float(r.split("|")[4]) > 0 for r in rows)

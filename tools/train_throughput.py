@@ -53,7 +53,7 @@ def run_setting(cfg: Path, out: Path, procs: int, workers: int, device: str, loa
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--settings", nargs="+", default=["1x0", "1x1", "1x2", "2x0"],
-                    help="PROCESSESxWORKERS, each a run of the same config")
+                    help="PROCESSESxWORKERS[:memory|stream], each a run of the same config (loader: --loader)")
     ap.add_argument("--size", default="96x128")
     ap.add_argument("--crop", default="none", help="HxW or none")
     ap.add_argument("--frames", type=int, default=16, help="synthetic frames in the training set")
@@ -74,16 +74,18 @@ def main(argv: list[str] | None = None) -> int:
                                  width=a.width, augment="true" if a.augment else "false"))
     rows = []
     for s in a.settings:
-        procs, workers = (int(x) for x in s.split("x"))
-        out = scratch / f"run_{s}"
+        shape, _, loader = s.partition(":")
+        procs, workers = (int(x) for x in shape.split("x"))
+        out = scratch / f"run_{shape}_{loader or a.loader}"
         subprocess.run(["rm", "-rf", str(out)], check=True)
-        rows.append(run_setting(cfg, out, procs, workers, a.device, a.loader, a.threads))
+        rows.append(run_setting(cfg, out, procs, workers, a.device, loader or a.loader, a.threads))
         print(json.dumps(rows[-1]), flush=True)
     base = rows[0]["samples_per_s"]
-    print(f"\n{a.size}, crop {a.crop}, batch {a.batch}, width {a.width}, augment {a.augment}, loader {a.loader}\n")
-    print("| processes | loader workers | samples/s | s/step | × first row | device |\n|---|---|---|---|---|---|")
+    print(f"\n{a.size}, crop {a.crop}, batch {a.batch}, width {a.width}, augment {a.augment}\n")
+    print("| processes | loader workers | loader | samples/s | s/step | × first row | device |\n"
+          "|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['processes']} | {r['workers']} | {r['samples_per_s']} | {r['s_per_step']} | "
+        print(f"| {r['processes']} | {r['workers']} | {r['loader']} | {r['samples_per_s']} | {r['s_per_step']} | "
               f"{r['samples_per_s'] / base:.2f} | {r['device']} |")
     return 0
 
