@@ -345,11 +345,12 @@ def train(preset: TrainPreset, out: str | Path, progress: bool = True, run: Any 
           stop_after: tuple[str, int] | None = None,
           on_step: Callable[[str, int, float], None] | None = None) -> dict[str, Any] | None:
     """Run the preset's stages (0, a, b); write the model folder; return the figures for the model card (None
-    on ranks other than 0 under torchrun). `run`: train_config.RunOptions (device, precision, loader, workers)."""
+    on ranks other than 0 under torchrun). `run`: train_config.RunOptions (device, precision, loader, workers);
+    without it, the CPU (the CLI and config files default to device `auto`)."""
     from . import train_dist
     from .train_config import RunOptions, check_preset
 
-    run = run or RunOptions()
+    run = run or RunOptions(device="cpu")
     where = f"preset {preset.name}"
     check_preset(preset, where)  # before an hour of stage 0, not after it
     check_val(preset.val, where)

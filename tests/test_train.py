@@ -142,7 +142,7 @@ def test_tiny_preset_is_bit_equal_through_the_config_path(tmp_path, loader, work
     from proxytta_edge.export.train_config import RunOptions, load_config, preset_path
 
     preset, run = load_config(preset_path("tiny"))
-    train(preset, tmp_path / "m", progress=False, run=RunOptions(loader=loader, workers=workers))
+    train(preset, tmp_path / "m", progress=False, run=RunOptions(loader=loader, workers=workers, device="cpu"))
     log = [json.loads(line) for line in (tmp_path / "m" / "train_log.jsonl").read_text().splitlines()]
     assert [[r["stage"], r["epoch"], r["train_loss"]] for r in log if r["stage"] != "b"] == TINY_REFERENCE["losses"]
     model, heads = load_model(tmp_path / "m")
@@ -169,7 +169,7 @@ def test_smoke_preset_first_steps_are_bit_equal_streaming(tmp_path, one_thread):
             raise StopTraining("enough")
 
     with pytest.raises(StopTraining):
-        train(get_preset("smoke"), tmp_path / "m", progress=False, run=RunOptions(loader="stream"),
+        train(get_preset("smoke"), tmp_path / "m", progress=False, run=RunOptions(loader="stream", device="cpu"),
               on_step=first_steps)
     assert losses == [1.1352816820144653, 0.62080317735672, 0.3820245563983917]
 
@@ -180,7 +180,7 @@ def test_stop_after_a_checkpoint_then_resume_gives_the_reference_weights(tmp_pat
     from proxytta_edge.cli import main
     from proxytta_edge.export.archs import weights_sha256
 
-    args = ["train", "--preset", "tiny", "--out", str(tmp_path / "m"), "--no-card"]
+    args = ["train", "--preset", "tiny", "--out", str(tmp_path / "m"), "--no-card", "--device", "cpu"]
     assert main(args + ["--stop-after", "0:1"]) == 0
     assert "stopped after stage 0 epoch 1" in capsys.readouterr().out
     assert not (tmp_path / "m" / "model.safetensors").exists()
