@@ -11,7 +11,7 @@ from proxytta_edge.export.model import load_model
 from proxytta_edge.export.train import get_preset, train
 
 
-def test_tiny_training_run_lowers_loss_and_resumes(tmp_path):
+def test_tiny_training_run_lowers_loss_and_resumes(tmp_path, one_thread):
     preset = get_preset("tiny")
     summary = train(preset, tmp_path / "m", progress=False)
     log = [json.loads(line) for line in (tmp_path / "m" / "train_log.jsonl").read_text().splitlines()]
@@ -76,7 +76,7 @@ def test_unknown_adapter_init_is_refused_before_training(tmp_path):
     assert not (tmp_path / "m" / "train_log.jsonl").exists()  # nothing trained
 
 
-def test_interrupted_stage_resumes_into_the_uninterrupted_run(tmp_path, monkeypatch):
+def test_interrupted_stage_resumes_into_the_uninterrupted_run(tmp_path, monkeypatch, one_thread):
     """A run killed after stage 0's first epoch and started again ends with the weights of a run never stopped:
     the resumed epochs draw the batches the uninterrupted run drew (not the first epoch's again)."""
     import proxytta_edge.export.train as train_mod
