@@ -106,7 +106,8 @@ def _run_options() -> list[Option]:
                example="/var/lib/proxytta/state.safetensors"),
         Option("state_every", int, 100, "frames between state saves (and always at shutdown)", min=1, example=100),
         Option("record", str, None, "also record the incoming frames into this folder, one run folder per start "
-               "(RECORD/run-YYYYMMDDTHHMMSSZ, folder: format; folder:RECORD reads every run; frames are dropped and "
+               "(RECORD/run-NNNNNN, numbered by a sequence kept in the folder, not the clock; folder: format; "
+               "folder:RECORD reads every run in start order; frames are dropped and "
                "counted when the disk falls behind)"),
         Option("predictions", str, None, "save each prediction as a 16-bit PNG (millimetres) in this folder, in "
                "the run's folder (PREDICTIONS/RUN/NNNNNN.png)"),

@@ -14,8 +14,12 @@ counting, the stop and the outputs:
 - State: resumed at start (weights, optimiser moments and step; the configured hyperparameters stay); a refused
   file (corrupt, other bundle or method) is moved aside to NAME.rejected-TIME, never overwritten; saved
   atomically every `state_every` frames and at shutdown.
-- Outputs: each start records and predicts into a run folder of its own (RECORD/RUN, PREDICTIONS/RUN), so a
-  restart never meets the last run's files; `append` continues one recording and one numbering instead.
+- Viewer: the `viewer` hook (`--rerun`, viewer.LiveViewer) runs inside the frame's error handling, after the
+  frame's outputs are written: whatever it raises (onnxruntime, the Rerun SDK, a viewer bug) never ends the run
+  nor counts as a failed frame; after VIEWER_MAX_FAILURES in a row it is switched off with one warning.
+- Outputs: each start records and predicts into a run folder of its own (RECORD/RUN, PREDICTIONS/RUN; RUN is
+  the next number of a sequence kept in those folders, runs.py, never the wall clock), so a restart never meets
+  the last run's files; `append` continues one recording and one numbering instead.
 - Bundle: one whose checks failed at export is refused unless `allow_unverified` (bundle.require_verified).
 """
 from __future__ import annotations
@@ -37,6 +41,7 @@ from .run_options import RunOptions, resolve_method
 
 POLL_S = 0.1  # how often the loop looks at the stop event while it waits for a frame
 CLOSE_TIMEOUT_S = 2.0  # each of outputs and source gets this long to close at shutdown
+VIEWER_MAX_FAILURES = 3  # viewer calls in a row that may fail before the viewer is switched off
 
 
 class ServiceError(KitError):
@@ -77,17 +82,20 @@ def _open_fds() -> int | None:
 
 class Service:
     """One run of the device loop. `on_frame(n, frame, result)` and `on_error(n, exc)` are optional hooks
-    (called on the loop's thread) for hosts that want the predictions or the failures."""
+    (called on the loop's thread) for hosts that want the predictions or the failures; `viewer(n, frame,
+    result)` is one whose failures never end the run (it is switched off instead)."""
 
     def __init__(self, options: RunOptions, *, default_bundle: str | Path | None = None,
                  out: Callable[[str], None] | None = None, err: Callable[[str], None] | None = None,
                  on_frame: Callable[[int, Any, Any], None] | None = None,
-                 on_error: Callable[[int, BaseException], None] | None = None):
+                 on_error: Callable[[int, BaseException], None] | None = None,
+                 viewer: Callable[[int, Any, Any], None] | None = None):
         self.opts = options
         self.default_bundle = default_bundle
         self._out = out or (lambda s: print(s, flush=True))
         self._err = err or (lambda s: print(s, file=sys.stderr, flush=True))
-        self.on_frame, self.on_error = on_frame, on_error
+        self.on_frame, self.on_error, self.viewer = on_frame, on_error, viewer
+        self.viewer_failures = 0  # in a row; the viewer is switched off (None) at VIEWER_MAX_FAILURES
         self.stop_event = threading.Event()
         self.stop_reason: str | None = None
         self.engine: Any = None
@@ -103,6 +111,7 @@ class Service:
         self.run_id: str | None = None  # this start's folder inside record / predictions (None: append)
         self.prediction_offset = 0  # append: the number of the first prediction this start writes
         self._pump_thread: threading.Thread | None = None
+        self._counts_at_start: dict[str, int] = {}  # the engine's counters when this run began (after a resume)
 
     # -- stop ------------------------------------------------------------------------------------------------
     def stop(self, reason: str = "stop requested") -> None:
@@ -153,7 +162,17 @@ class Service:
                              predict_precision=o.precision, monitor=o.monitor_config())
         if o.state:
             self._resume(o.state)
+        # a resumed engine's counters continue the earlier runs'; this run's summary counts from here
+        self._counts_at_start = self._counts()
         return self.engine
+
+    def _counts(self) -> dict[str, int]:
+        s = self.engine.stats
+        return {k: getattr(s, k) for k in s.COUNTERS}
+
+    def run_counts(self) -> dict[str, int]:
+        """The engine's counters (EngineStats.COUNTERS) for this run only, not the resumed state's earlier runs."""
+        return {k: v - self._counts_at_start.get(k, 0) for k, v in self._counts().items()}
 
     def _resume(self, state: str) -> None:
         from proxytta_edge.adapters.atomic import remove_stale_temps
@@ -220,12 +239,11 @@ class Service:
         return 0
 
     def _open_outputs(self, manifest: dict[str, Any]) -> Any:
-        """Each start writes into run folders of its own (RECORD/RUN, PREDICTIONS/RUN), so a restart never meets
-        the last run's files; `append` continues the folders themselves (the recording's index, the predictions'
+        """Each start writes into run folders of its own (RECORD/RUN, PREDICTIONS/RUN; RUN from the folders'
+        sequence, runs.py), so a restart never meets the last run's files; `append` continues the folders themselves (the recording's index, the predictions'
         numbering after the highest one there)."""
-        from proxytta_edge.adapters.recording import new_run_id
-
         from .outputs import LiveOutputs
+        from .runs import next_run_id
 
         o = self.opts
         record, predictions = o.record, o.predictions
@@ -235,7 +253,7 @@ class Service:
                 numbers = [int(p.stem) for p in Path(predictions).glob("*.png") if p.stem.isdigit()]
                 self.prediction_offset = max(numbers, default=-1) + 1
         elif record or predictions:
-            self.run_id = new_run_id(record, predictions)
+            self.run_id = next_run_id(record, predictions)
             record = record and str(Path(record) / self.run_id)
             predictions = predictions and str(Path(predictions) / self.run_id)
             self._err(f"run {self.run_id}: " + ", ".join(f"{what} in {path}" for what, path in
@@ -302,6 +320,8 @@ class Service:
             self.outputs.write(item, f, res.depth, self.prediction_offset + n)
             for ev in res.events:
                 self._err(f"frame {ev.frame}: {ev.kind}: {ev.detail}")
+            if self.viewer is not None:
+                self._view(n, f, res)
             if self.on_frame is not None:
                 self.on_frame(n, f, res)
             lat.append(res.timings_ms["total"])
@@ -314,6 +334,21 @@ class Service:
                 last_status, window_start, window_frames = now, now, 0
             if o.frames and self.processed >= o.frames:
                 self.stop(f"{o.frames} frames done")
+
+    def _view(self, n: int, frame: Any, res: Any) -> None:
+        """The viewer's call for a frame that succeeded: what the run did matters more than what could not be shown,
+        so any Exception is caught here (a viewer is never the reason a service restarts)."""
+        try:
+            self.viewer(n, frame, res)
+        except Exception as exc:
+            self.viewer_failures += 1
+            if self.viewer_failures >= VIEWER_MAX_FAILURES:
+                line = f"{type(exc).__name__}: {' '.join(str(exc).split())[:160]}"
+                self._err(f"viewer: switched off after {self.viewer_failures} failures in a row (last, frame {n}: "
+                          f"{line}); the run goes on without it")
+                self.viewer = None
+            return
+        self.viewer_failures = 0
 
     def _frame_failed(self, n: int, exc: BaseException) -> None:
         self.failures += 1
@@ -330,7 +365,7 @@ class Service:
     def _status(self, fps: float, lat: deque, losses: dict[str, float]) -> None:
         import numpy as np
 
-        s = self.engine.stats
+        s = self.run_counts()
         rss, fds = _rss_mb(), _open_fds()
         if rss is not None:
             self.rss_mb.append((self.processed, rss))
@@ -338,8 +373,8 @@ class Service:
         saved = f" | state saved at {self.last_save_frame}" if self.last_save_frame is not None else ""
         dropped = f" dropped-recorded {self.outputs.dropped}" if self.outputs is not None and self.outputs.dropped else ""
         self._out(f"[{self.processed} frames] {fps:.1f} fps | latency median {np.median(lat):.1f} ms p95 "
-                  f"{np.percentile(lat, 95):.1f} ms | {loss} | nan-steps {s.nan_steps} restores {s.restores} "
-                  f"budget-skips {s.budget_skipped} failed-frames {self.failures}{dropped} | "
+                  f"{np.percentile(lat, 95):.1f} ms | {loss} | nan-steps {s['nan_steps']} restores {s['restores']} "
+                  f"budget-skips {s['budget_skipped']} failed-frames {self.failures}{dropped} | "
                   f"rss {rss or 0:.0f} MB fds {fds if fds is not None else '?'}{saved}")
 
     def _shutdown(self, failure: BaseException | None) -> None:
@@ -358,11 +393,13 @@ class Service:
         if self.source is not None:
             _bounded(self.source.close, CLOSE_TIMEOUT_S, "source", self._err)
         if self.engine is not None and (failure is None or isinstance(failure, KitError)):
-            s = self.engine.stats
+            s = self.run_counts()
             rec = f", {self.outputs.dropped} recorded frames dropped" if self.outputs and self.outputs.dropped else ""
             why = f" (stopped: {self.stop_reason})" if self.stop_reason else ""
-            self._out(f"done: {self.processed} frames, {s.steps} adaptation steps, {s.nan_steps} dropped steps, "
-                      f"{s.restores} restores, {self.failures} failed frames{rec}{why}")
+            view = f", viewer off after {self.viewer_failures} failures" if self.viewer_failures >= VIEWER_MAX_FAILURES \
+                else ""
+            self._out(f"done: {self.processed} frames, {s['steps']} adaptation steps, {s['nan_steps']} dropped steps, "
+                      f"{s['restores']} restores, {self.failures} failed frames{rec}{view}{why}")
         if self.opts.state and self.engine is not None and not saved and failure is None:
             raise ServiceError(f"the state could not be saved to {self.opts.state} at shutdown")
 

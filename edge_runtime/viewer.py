@@ -7,8 +7,10 @@ robot runs. Off by default: without the flag no viewer object exists and the loo
 
 Entities (timelines: `frame`, the frame's position in the stream; `stamp`, the frame's own time):
   world                               view coordinates RDF (x right, y down, z forward: the camera's optical frame)
-  world/camera                        Pinhole: K and resolution of the frames the network sees, so every depth
-                                      image below shows as a point cloud in the 3D view
+  world/camera                        Pinhole: K and resolution of the frames the network sees (after the crop
+                                      and resize to the bundle's input size), camera_xyz RDF, image plane drawn
+                                      at IMAGE_PLANE_M metres, so every depth image below shows as a point
+                                      cloud in the 3D view
   world/camera/rgb                    Image: the colour image
   world/camera/sparse                 DepthImage: the sparse input
   world/camera/gt                     DepthImage: the dense ground truth, where the source has one
@@ -31,6 +33,7 @@ from __future__ import annotations
 
 import logging
 import os
+import time
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -45,6 +48,7 @@ log = logging.getLogger(__name__)
 SPAWN = "spawn"  # the bare flag's value
 FLUSH_S = 10.0  # how long close() waits for buffered frames to reach a viewer
 APP_ID = "proxytta"
+IMAGE_PLANE_M = 1.0  # where the 3D view draws the camera's image plane, in metres (the depth images' unit)
 EPOCH_S = 1e8  # stamps above this are wall-clock times (a bag's), below it seconds since the stream began
 
 
@@ -108,7 +112,8 @@ class Viewer:
         K = tuple(frame.K.reshape(-1)) + (frame.width, frame.height)
         if K != self._K:  # the camera changes rarely: log it when it does
             rec.log("world/camera", rr.Pinhole(image_from_camera=frame.K, resolution=[frame.width, frame.height],
-                                               camera_xyz=rr.ViewCoordinates.RDF))
+                                               camera_xyz=rr.ViewCoordinates.RDF,
+                                               image_plane_distance=IMAGE_PLANE_M))
             self._K = K
         rec.log("world/camera/rgb", rr.Image(frame.rgb))
         rec.log("world/camera/sparse", rr.DepthImage(_mm(frame.sparse), meter=1000.0))
@@ -155,27 +160,33 @@ def open_viewer(target: str | None, profile: Mapping[str, Any] | None = None) ->
 
 
 class LiveViewer:
-    """`proxytta run --rerun`: a live loop runs one method, so the un-adapted network's prediction (`none`) comes
-    from a second, non-adapting engine on the same bundle, built at the first frame. It costs one extra encode and
-    predict per frame, only while the viewer is on."""
+    """`proxytta run --rerun`: a live loop runs one method, so the un-adapted network's prediction (`none`) is made
+    beside it with the running engine's own onnxruntime sessions and the source weights of its adaptation layer
+    (the engine's monitor pass): one extra encode and predict per frame while the viewer is on, and no second set
+    of sessions in memory. Service calls it inside the frame's error handling (service.Service's `viewer`)."""
 
     def __init__(self, viewer: Viewer, service: Any):
         self.viewer, self.service = viewer, service
-        self._none: Any = None
         self._started = False
+
+    def source_prediction(self, engine: Any, frame: Any) -> Any:
+        """The network before any adaptation on `frame`, as a FrameResult-like record (depth H×W, no losses)."""
+        from .optimizer import torch_threads
+        from .results import FrameResult
+
+        t = time.perf_counter()
+        with torch_threads(engine.layer_threads):
+            depth = engine._predict(engine._encode(frame.rgb, frame.sparse, {}), source=True)[0][0, 0]
+        return FrameResult(depth, {}, {"total": (time.perf_counter() - t) * 1000.0}, 0)
 
     def __call__(self, n: int, frame: Any, result: Any) -> None:
         engine = self.service.engine
         if not self._started:  # the first frame: the service's engine exists now
             self._started = True
             self.viewer.set_profile(engine.profile)
-            if engine.method.adapts:
-                from .engine import Engine
-                from .run_options import resolve_method
-
-                o = self.service.opts  # the run's execution providers and threads, as the service's own engine
-                self._none = Engine(engine.bundle, resolve_method(engine.bundle, "none", {}), threads=o.threads,
-                                    providers=o.providers.split(",") if o.providers else None)
-        results = {} if self._none is None else {"none": self._none.process(frame.rgb, frame.sparse, n)}
+        results = {"none": self.source_prediction(engine, frame)} if engine.method.adapts else {}
         results[engine.method.name] = result
         self.viewer.log(n, frame, results)
+
+    def close(self) -> None:
+        self.viewer.close()

@@ -35,8 +35,8 @@ def run(args: argparse.Namespace) -> int:
         use_shared_thread_pool(opts.threads, report=lambda s: print(s, file=sys.stderr))
     service = Service(opts, default_bundle=DEFAULT_BUNDLE)
     viewer = open_viewer(args.rerun)
-    if viewer is not None:  # one call per frame, on the loop's thread (Service's on_frame hook)
-        service.on_frame = LiveViewer(viewer, service)
+    if viewer is not None:  # one call per frame, on the loop's thread; its failures never end the run
+        service.viewer = LiveViewer(viewer, service)
     try:
         with service.handle_signals():  # restored however run ends, a source that fails to open included
             code = service.run()

@@ -258,7 +258,11 @@ def test_a_second_signal_exits_at_once(sig):
 
 
 def _files(folder: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+    """Every file of a run, or of every run in a folder of runs (not the folder's run sequence, which moves)."""
+    from proxytta_edge.edge_runtime.runs import SEQUENCE_FILE
+
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*"))
+            if p.is_file() and p.name != SEQUENCE_FILE}
 
 
 def test_two_runs_with_the_same_record_and_predictions_both_start_and_keep_the_first_runs_files(tiny_bundle,
@@ -323,7 +327,7 @@ def test_kill_9_mid_run_then_a_restart_keeps_the_state_and_the_recording(tiny_bu
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == -signal.SIGKILL
-    (killed,) = list(rec.iterdir())
+    (killed,) = [p for p in rec.iterdir() if p.is_dir()]
     kept = _files(killed)
     frames = list(open_source(f"folder:{killed}"))
     assert len(frames) >= 1 and all(f.rgb.shape == (48, 64, 3) for f in frames)
@@ -332,6 +336,42 @@ def test_kill_9_mid_run_then_a_restart_keeps_the_state_and_the_recording(tiny_bu
     assert restart.run() == 0
     assert f"state: resumed from {state}" in "\n".join(lines)
     assert {k: v for k, v in _files(killed).items() if k in kept} == kept
-    runs = sorted(rec.iterdir())
-    assert len(runs) == 2 and len(open_source(f"folder:{runs[1]}")) == 3
+    runs = sorted(p for p in rec.iterdir() if p.is_dir())
+    assert len(runs) == 2 and runs[0] == killed and len(open_source(f"folder:{runs[1]}")) == 3
     assert len(open_source(f"folder:{rec}")) == len(frames) + 3
+
+
+def test_run_folders_follow_the_start_order_whatever_the_clock(tiny_bundle, tmp_path):
+    """Eleven starts into one record folder (within a second or two: a wall-clock name would need -2 … -11 and
+    `-10` sorts before `-2`): folder:RECORD reads the runs in the order they started, and the numbers come from the
+    folder's sequence, not from the time."""
+    from proxytta_edge.adapters import open_source
+    from proxytta_edge.edge_runtime.runs import SEQUENCE_FILE
+
+    rec = tmp_path / "rec"
+    opts = options(tiny_bundle, source=STREAM.format(n=1), record=str(rec), method="lz")
+    engine, started = None, []
+    for _ in range(11):
+        service, _ = quiet_service(opts)
+        if engine is not None:
+            service.engine = engine  # one engine for every start: the test is about the folders
+        assert service.run() == 0
+        engine = service.engine
+        started.append(service.run_id)
+    assert open_source(f"folder:{rec}").sensor_meta["runs"] == started
+    assert started[-1] == "run-000011" and (rec / SEQUENCE_FILE).read_text() == "11\n"
+
+
+def test_a_lost_or_damaged_run_sequence_never_reuses_a_run(tiny_bundle, tmp_path):
+    from proxytta_edge.adapters.errors import KitError
+    from proxytta_edge.edge_runtime.runs import SEQUENCE_FILE, next_run_id
+
+    rec, preds = tmp_path / "rec", tmp_path / "pred"
+    for _ in range(3):
+        (rec / next_run_id(rec, preds)).mkdir(parents=True)
+    (rec / SEQUENCE_FILE).unlink()  # lost: the run folders there still count
+    (preds / SEQUENCE_FILE).write_text("1\n")  # stale: the highest wins
+    assert next_run_id(rec, preds) == "run-000004"
+    (rec / SEQUENCE_FILE).write_text("garbage")
+    with pytest.raises(KitError, match=f"{SEQUENCE_FILE}: expected the last run number"):
+        next_run_id(rec)

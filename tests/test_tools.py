@@ -120,3 +120,10 @@ def test_recipe_probe_scores_a_short_run_against_nearest_fill(tool, capsys, tmp_
     assert all(r[k] > 0 for r in rows[1:] for k in ("val0", "val00", "syn", "syn0"))
     model, _ = load_model(tmp_path / "m")
     assert model.cfg.width == 8
+
+
+def test_viewer_memory_measures_each_way_of_making_the_none_prediction(tool, tiny_bundle):
+    m = tool("viewer_memory")
+    for way in m.WAYS:
+        line = m.measure(str(tiny_bundle), way, 1, 1)
+        assert line.startswith(way) and " MB after 1 frames: " in line

@@ -85,3 +85,118 @@ def test_rerun_flag_parses(argv):
 
     args = build_parser().parse_args(argv + (["--source", "x"] if argv[0] == "run" else []))
     assert args.rerun == ("spawn" if len(argv) == 2 else "x.rrd")
+
+
+def pinhole(path: Path) -> dict[str, list]:
+    """The logged Pinhole's components, read back from the recording: {component: [value per row]}."""
+    for chunk in RrdReader(str(path)).store().stream():
+        if chunk.entity_path == "/world/camera":
+            batch = chunk.to_record_batch()
+            return {k.split(":", 1)[1]: [v[0] for v in batch.column(k).to_pylist()]
+                    for k in batch.schema.names if k.startswith("Pinhole:")}
+    raise AssertionError(f"no /world/camera in {path}")
+
+
+def test_run_logs_the_pinhole_of_the_frames_the_network_sees(tiny_bundle, tmp_path, capsys):
+    """A 96×128 source into the 48×64 bundle: the Pinhole carries the K of the resized frames (half the source's),
+    their resolution, RDF axes, the image plane in metres, and the depth images say millimetres (meter = 1000)."""
+    from proxytta_edge.adapters import open_source
+    from proxytta_edge.adapters.frame import center_crop_to_aspect, resize_frame
+    from proxytta_edge.edge_runtime.viewer import IMAGE_PLANE_M
+
+    source = "synthetic:indoor?frames=2&size=96x128&sparse=uniform:0.02&seed=5"
+    rrd = tmp_path / "run.rrd"
+    assert main(["run", "--bundle", str(tiny_bundle), "--source", source, "--method", "lz", "--frames", "2",
+                 "--rerun", str(rrd)]) == 0
+    src = open_source(source)[0]
+    seen = resize_frame(center_crop_to_aspect(src, 48, 64), 48, 64)
+    assert seen.K[0, 0] == pytest.approx(src.K[0, 0] / 2)
+    cam = pinhole(rrd)
+    assert len(cam["image_from_camera"]) == 1  # logged once: the camera does not change
+    K = np.array(cam["image_from_camera"][0]).reshape(3, 3).T  # Rerun stores the matrix column-major
+    np.testing.assert_allclose(K, seen.K, rtol=1e-6)
+    assert cam["resolution"] == [[64.0, 48.0]]
+    assert cam["image_plane_distance"] == [IMAGE_PLANE_M]
+    import rerun as rr
+
+    rdf = rr.components.ViewCoordinatesBatch(rr.ViewCoordinates.RDF).as_arrow_array().to_pylist()
+    assert cam["camera_xyz"] == rdf
+    depth_images = set()
+    for chunk in RrdReader(str(rrd)).store().stream():
+        batch = chunk.to_record_batch()
+        if "DepthImage:meter" in batch.schema.names:
+            depth_images.add(chunk.entity_path)
+            assert {v[0] for v in batch.column("DepthImage:meter").to_pylist()} == {1000.0}, chunk.entity_path
+    assert {"/world/camera/sparse", "/world/camera/gt", "/world/camera/prediction/lz"} <= depth_images
+
+
+def test_a_failing_viewer_is_switched_off_with_one_warning_and_the_run_goes_on(tiny_bundle, tmp_path):
+    """The Rerun SDK's own error (a depth image that is not 2-D) raised from the viewer on every frame from the
+    third on: the run processes every frame, ends 0, says so once, and the recording keeps the frames before."""
+    import dataclasses
+
+    from proxytta_edge.edge_runtime.run_options import RunOptions
+    from proxytta_edge.edge_runtime.service import VIEWER_MAX_FAILURES, Service
+    from proxytta_edge.edge_runtime.viewer import LiveViewer, Viewer
+
+    opts = RunOptions.defaults()
+    opts.run.update(bundle=str(tiny_bundle), source=TINY_STREAM, method="lz", status_every_s=60.0)
+    lines: list[str] = []
+    service = Service(opts, out=lines.append, err=lines.append)
+    rrd = tmp_path / "run.rrd"
+    live = LiveViewer(Viewer(str(rrd)), service)
+    calls = []
+
+    def view(n, frame, result):
+        calls.append(n)
+        bad = dataclasses.replace(result, depth=np.repeat(result.depth[..., None], 3, -1))  # H×W×3
+        live(n, frame, result if n < 2 else bad)
+
+    service.viewer = view
+    try:
+        assert service.run() == 0
+    finally:
+        live.close()
+    assert service.processed == 6 and service.failures == 0
+    assert calls == [0, 1, 2, 3, 4][:2 + VIEWER_MAX_FAILURES]  # off after VIEWER_MAX_FAILURES in a row
+    warnings = [l for l in lines if l.startswith("viewer:")]
+    assert len(warnings) == 1 and "switched off" in warnings[0] and "DepthImage must be 2D" in warnings[0]
+    assert entity_rows(rrd)["/world/camera/prediction/lz"] == 2
+
+
+def test_the_live_viewer_uses_the_running_engines_sessions(tiny_bundle, tmp_path):
+    """`none` beside the adapting method comes from the engine's own sessions (no second engine: no second set
+    of onnxruntime sessions in memory) and is exactly what a non-adapting engine predicts."""
+    import gc
+
+    import onnxruntime as ort
+
+    from proxytta_edge.edge_runtime.bundle import load_bundle
+    from proxytta_edge.edge_runtime.engine import Engine
+    from proxytta_edge.edge_runtime.run_options import RunOptions, resolve_method
+    from proxytta_edge.edge_runtime.service import Service
+    from proxytta_edge.edge_runtime.viewer import LiveViewer, Viewer
+
+    opts = RunOptions.defaults()
+    opts.run.update(bundle=str(tiny_bundle), source=TINY_STREAM, method="proxytta-fast", status_every_s=60.0,
+                    frames=3)
+    service = Service(opts, out=lambda s: None, err=lambda s: None)
+    live = LiveViewer(Viewer(str(tmp_path / "run.rrd")), service)
+    sessions, logged = [], []
+
+    def view(n, frame, result):
+        live(n, frame, result)
+        gc.collect()
+        sessions.append(sum(isinstance(o, ort.InferenceSession) for o in gc.get_objects()))
+        logged.append((frame, live.source_prediction(service.engine, frame).depth))
+
+    service.viewer = view
+    assert service.run() == 0
+    live.close()
+    engine = service.engine
+    own = sum(s is not None for s in (engine.encode, engine.predict, engine.adapt, engine.proxy))
+    assert sessions == [own] * 3
+    bundle = load_bundle(tiny_bundle)
+    none = Engine(bundle, resolve_method(bundle, "none", {}))
+    for frame, depth in logged:
+        np.testing.assert_allclose(depth, none.process(frame.rgb, frame.sparse).depth, rtol=1e-6, atol=1e-6)
