@@ -189,6 +189,17 @@ def test_resume_keeps_the_configured_lr_and_restores_moments_and_step(tiny_bundl
     np.testing.assert_array_equal(st["exp_avg"].numpy(), saved["opt.0.exp_avg"].numpy().reshape(st["exp_avg"].shape))
 
 
+def test_a_resumed_runs_summary_counts_its_own_steps(tiny_bundle, tmp_path):
+    """The state carries the engine's counters over; the done line and the status lines count this run's only."""
+    state = tmp_path / "state.safetensors"
+    first, _ = quiet_service(options(tiny_bundle, source=STREAM.format(n=3), state=str(state), method="lz"))
+    assert first.run() == 0
+    second, lines = quiet_service(options(tiny_bundle, source=STREAM.format(n=2), state=str(state), method="lz"))
+    assert second.run() == 0
+    assert second.engine.stats.steps == 15  # 5 frames × 3 steps in all
+    assert lines[-1].startswith("done: 2 frames, 6 adaptation steps"), lines[-1]
+
+
 @pytest.mark.parametrize("damage", ["other-method", "corrupt"])
 def test_a_refused_state_file_is_moved_aside_never_overwritten(tiny_bundle, tmp_path, damage):
     state = tmp_path / "state.safetensors"
@@ -341,17 +352,20 @@ def test_kill_9_mid_run_then_a_restart_keeps_the_state_and_the_recording(tiny_bu
     assert len(open_source(f"folder:{rec}")) == len(frames) + 3
 
 
-def test_run_folders_follow_the_start_order_whatever_the_clock(tiny_bundle, tmp_path):
-    """Eleven starts into one record folder (within a second or two: a wall-clock name would need -2 … -11 and
-    `-10` sorts before `-2`): folder:RECORD reads the runs in the order they started, and the numbers come from the
-    folder's sequence, not from the time."""
+def test_run_folders_follow_the_start_order_whatever_the_clock(tiny_bundle, tmp_path, monkeypatch):
+    """Eleven starts into one record folder, the last on a board whose clock went back to 1970 (no real-time
+    clock): folder:RECORD reads the runs in the order they started (`run-000010` after `run-000002`), numbered by
+    the folder's sequence, not by the time."""
     from proxytta_edge.adapters import open_source
     from proxytta_edge.edge_runtime.runs import SEQUENCE_FILE
 
     rec = tmp_path / "rec"
     opts = options(tiny_bundle, source=STREAM.format(n=1), record=str(rec), method="lz")
     engine, started = None, []
-    for _ in range(11):
+    for k in range(11):
+        if k == 10:
+            real_gmtime = time.gmtime
+            monkeypatch.setattr(time, "gmtime", lambda secs=None: real_gmtime(0))
         service, _ = quiet_service(opts)
         if engine is not None:
             service.engine = engine  # one engine for every start: the test is about the folders
