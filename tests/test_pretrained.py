@@ -2,6 +2,7 @@
 import json
 import math
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -41,6 +42,34 @@ def test_mobilenet_v2_top5_matches_the_published_file():
     logits, ref = _check("mobilenet_v2_imagenet")
     assert logits.shape == (1, 1001)
     assert logits[0].topk(5).indices.tolist() == ref["top5_class_indices"]
+
+
+def test_mobilenet_v2_softmax_scores_match_the_published_file():
+    """The published file's top-5 scores, class by class: the loader's float network differs from the quantised
+    original by at most 0.014 (0.120 for its 0.133); a half-pixel shift (PyTorch's symmetric padding at the
+    stride-2 layers) by 0.063 (0.715 for its 0.777, 0.098 for its 0.035)."""
+    logits, ref = _check("mobilenet_v2_imagenet")
+    scores = torch.softmax(logits[0].double(), 0)[ref["top5_class_indices"]].numpy()
+    np.testing.assert_allclose(scores, ref["top5_softmax_scores"], atol=0.025, rtol=0)
+
+
+# the published DeepLab file's label map on check_input.png (LiteRT 2.3.0 on original.tflite, 513×513; its label
+# histogram is check.json's exactly), as an 8-bit PNG
+DEEPLAB_LABELS = Path(__file__).parent / "data" / "deeplab_check_labels.png"
+
+
+def test_deeplab_label_map_matches_the_published_file_pixel_for_pixel():
+    """Where each label is, not only how many: the loader's labels differ from the published map at 389 of
+    263,169 pixels (0.15 %, the dequantised weights); the class logits resized without align_corners (a half-pixel
+    shift of every boundary) at 2,768, which the 2 % histogram test lets through. (At 513×513 every stride-2 layer
+    sees an odd size, where TensorFlow's SAME padding is symmetric: the padding itself is checked by the scores.)"""
+    import cv2
+
+    labels, _ = _check("deeplabv3_mobilenet_v2_coco_voc")
+    want = cv2.imread(str(DEEPLAB_LABELS), cv2.IMREAD_UNCHANGED)
+    got = labels[0].argmax(0).numpy()
+    assert got.shape == want.shape == (513, 513)
+    assert int((got != want).sum()) <= 0.003 * want.size
 
 
 def test_deeplab_label_histogram_within_2_percent():
