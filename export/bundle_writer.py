@@ -37,6 +37,7 @@ from .ort_forms import INT8_ORT_PASSES, ort_friendly
 from .proxy import ProxyHeads
 from .reduced_precision import (DEFAULT_MAX_REL_CHANGE, adapter_outputs, predict_mae_mm, refusal,
                                 to_fp16, to_int8)
+from .shipped_paths import portable_uri
 
 PARITY_FORMAT = "proxytta-parity/1"
 PARITY_FRAMES_STORED = 2  # frames kept in parity.safetensors (all parity frames count for reduced precision)
@@ -176,7 +177,8 @@ def parity_tensors(ref: _Reference, uri: str, stored: int = PARITY_FRAMES_STORED
             for name, val in out.items():
                 if name != "p_t":
                     t[f"f{k}.{v}.{name}"] = val.numpy()
-    meta = {"format": PARITY_FORMAT, "frames": str(len(frames)), "variants": ",".join(ref.variants), "data": uri}
+    meta = {"format": PARITY_FORMAT, "frames": str(len(frames)), "variants": ",".join(ref.variants),
+            "data": portable_uri(uri)}
     return {k: np.array(v, order="C") for k, v in t.items()}, meta  # (ascontiguousarray makes 0-d arrays 1-d)
 
 
@@ -381,7 +383,8 @@ def export_bundle(model: EdgeDC, heads: ProxyHeads | None, height: int, width: i
         if fp16 or int8_calib:
             step("reduced precision")
             extra, reduced = _reduced_precision(staging, ref, model, frames, calib, opset, fp16, bool(int8_calib),
-                                                {"eval": parity_uri, "calib": int8_calib or ""}, props,
+                                                {"eval": portable_uri(parity_uri),
+                                                 "calib": portable_uri(int8_calib) if int8_calib else ""}, props,
                                                 max_rel_change)
             protos.update(extra)
             bar.update(len(extra))
@@ -417,7 +420,7 @@ def finish_bundle(staging: Path, out: Path, manifest: dict[str, Any], parity_uri
 
     checks = run_checks(load_bundle(staging))
     manifest["parity"] = parity_figures(checks)
-    manifest["parity"]["data"] = parity_uri
+    manifest["parity"]["data"] = portable_uri(parity_uri)
     atomic_write_text(staging / MANIFEST, json.dumps(manifest, indent=2))
     for f in staging.iterdir():  # atomic_path's temporary files are private (0600); a bundle is shared
         f.chmod(0o644)

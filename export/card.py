@@ -13,6 +13,7 @@ from proxytta_edge.edge_runtime.baselines import nearest_fill
 from proxytta_edge.edge_runtime.metrics import depth_metrics, mean_metrics
 
 from .model import ContractNet, EdgeDC, ModelConfig, count_parameters
+from .shipped_paths import portable_uri
 from .train import REAL_DATA, FrameBank, evaluate, proxy_loss
 
 TARGETS = {
@@ -131,13 +132,11 @@ def write_card(out_dir: Path, command: str, summary: dict[str, Any], figures: di
              f"; m_φ initialised {'as the identity' if pre.get('adapter_init') == 'identity' else 'Kaiming (the official code)'} before stage a.",
              ""]
     if summary.get("pretrained"):
-        lines += [f"The image encoder started from {summary['pretrained']}, and stage 0 fine-tuned it at lr "
-                  f"{pre['pretrained_lr']:g} (the other layers at {pre['stage0']['lr']:g}): these weights are the "
-                  "kit's own training output; the pretrained tensors are not part of it.", ""]
+        lines += [pretrained_note(summary["pretrained"], pre["pretrained_lr"], pre["stage0"]["lr"]), ""]
     lines += ["## Data", ""]
     for uri in summary["sources_used"]:
         scheme = uri.split(":", 1)[0]
-        lines.append(f"- `{uri}` — {LICENSES.get(scheme, '')}")
+        lines.append(f"- `{portable_uri(uri)}` — {LICENSES.get(scheme, '')}")
     lines += ["", "Targets (never trained on): TUM fr1/desk, TUM fr1/rpy (late part) and NYU v2, sparse input sampled "
               "from the dense depth with `harris` (0.5 % of pixels), 240×320, evaluated on 0.2–5 m.", "",
               "## Figures (no adaptation), mm and 1/km", "",
@@ -184,6 +183,17 @@ def write_card(out_dir: Path, command: str, summary: dict[str, Any], figures: di
     atomic_write_text(out_dir / "MODEL_CARD.md", text)
     atomic_write_text(out_dir / "metrics.json", json.dumps(figures, indent=2))
     return text
+
+
+def pretrained_note(source: str, pretrained_lr: float, lr: float) -> str:
+    """What a model whose encoder was fine-tuned from pretrained weights is, and under which licence: a derivative
+    of those weights (`source` is the network's pretrained_source(), its licence the last `;`-part)."""
+    name, _, licence = source.rpartition(";")
+    return (f"The image encoder is derived from the pretrained {name.strip() or source} ({licence.strip()}): stage 0 "
+            f"started from those weights and fine-tuned them at lr {pretrained_lr:g} (the other layers at {lr:g}), so "
+            f"the encoder in model.safetensors is a light fine-tune of them, a derivative of {licence.strip()} "
+            "weights: redistributing it keeps that licence and its attribution (../shared/weights names both). The "
+            "original pretrained tensors are not shipped.")
 
 
 def _goal(value: float, goal: float | None) -> str:

@@ -468,8 +468,11 @@ def train(preset: TrainPreset, out: str | Path, progress: bool = True) -> dict[s
     heads.eval()
     model.eval()
     val = evaluate(model, val_bank)
+    from .shipped_paths import portable_uri  # the summary ships: data named as a checkout reaches it
+
     figures = {"preset": asdict(preset), "train_frames": len(train_bank), "val_frames": len(val_bank),
-               "sources_used": train_bank.used, "val_sources_used": val_bank.used,
+               "sources_used": [portable_uri(u) for u in train_bank.used],
+               "val_sources_used": [portable_uri(u) for u in val_bank.used],
                "val": val, "val_null_image": evaluate(model, val_bank, image="null"),
                "proxy_val": {"proxy_loss": proxy_loss(model, heads, val_bank)}, "target_ema": ema,
                "pretrained": model.pretrained_source() if preset.pretrained_lr > 0 else None,

@@ -277,3 +277,64 @@ def test_verify_runs_the_graphs_at_the_level_the_device_runs(exported):
     b = load_bundle(exported[0])
     parity_checks(b)
     assert {key[3] for key in b._sessions} == {"all"}  # (file, providers, threads, opt_level): Bundle.session's default
+
+
+# -- paths in shipped files ---------------------------------------------------------------------------------------
+REPO = Path(__file__).resolve().parents[1]
+SHIPPED = sorted([*REPO.glob("models/*/MODEL_CARD.md"), *REPO.glob("models/*/train_summary.json"),
+                  *REPO.glob("bundles/*/manifest.json")])
+
+
+def test_shipped_files_name_data_relative_to_the_checkout():
+    """No model card, training summary or bundle manifest names a path of the machine that wrote it."""
+    import re
+
+    assert len(SHIPPED) >= 10
+    absolute = re.compile(r"(?:^|[\s`\"':=])(/(?:work|home|root|tmp|mnt|opt|Users)/[^\s`\"']*)")
+    found = {str(p.relative_to(REPO)): absolute.findall(p.read_text()) for p in SHIPPED}
+    assert {k: v for k, v in found.items() if v} == {}
+
+
+def test_portable_uri_names_the_shared_folder_and_the_checkout_relatively():
+    from proxytta_edge.export.shipped_paths import REPO as ROOT, SHARED, portable_uri
+
+    assert portable_uri(f"tum:{SHARED}/data/real/tum_fr1_desk?size=240x320&frames=0:2") == \
+        "tum:../shared/data/real/tum_fr1_desk?size=240x320&frames=0:2"
+    assert portable_uri(f"folder:{ROOT}/recordings/a") == "folder:recordings/a"
+    for kept in ("synthetic:indoor?frames=4&seed=7", "tum:../shared/data/real/x", "folder:/data/elsewhere?frames=0:2"):
+        assert portable_uri(kept) == kept
+
+
+def test_an_exported_manifest_names_its_parity_data_relatively(exported, tmp_path):
+    """The parity frames read from ../shared by their absolute path (as the export's default finds them) are named
+    `../shared/...` in the manifest the export writes."""
+    from proxytta_edge.export.bundle_writer import finish_bundle
+    from proxytta_edge.export.shipped_paths import SHARED
+
+    path, m, _, _ = exported
+    staging = tmp_path / "staging"
+    shutil.copytree(path, staging)
+    uri = f"tum:{SHARED.resolve()}/data/real/tum_fr1_desk?size=48x64&frames=0:2"
+    out, _ = finish_bundle(staging, tmp_path / "bundle", copy.deepcopy(m), uri, force=True)
+    assert json.loads((out / "manifest.json").read_text())["parity"]["data"] == \
+        "tum:../shared/data/real/tum_fr1_desk?size=48x64&frames=0:2"
+
+
+def test_the_model_card_names_data_relatively_and_the_encoder_as_derived(tmp_path):
+    """The card of the shipped mobilenet-dc, rewritten from its own summary and figures with the training sources
+    as the build machine named them (absolute): `../shared/...` in the card, the encoder 'derived from' the
+    Apache-2.0 weights."""
+    from proxytta_edge.export.card import write_card
+    from proxytta_edge.export.shipped_paths import SHARED
+
+    folder = REPO / "models" / "mobilenet-dc"
+    summary = json.loads((folder / "train_summary.json").read_text())
+    summary["sources_used"] = [u.replace("../shared", str(SHARED.resolve())) for u in summary["sources_used"]]
+    assert any(str(SHARED.resolve()) in u for u in summary["sources_used"])
+    figures = json.loads((folder / "metrics.json").read_text())
+    out = tmp_path / "mobilenet-dc"
+    out.mkdir()
+    text = write_card(out, "proxytta train --preset mobilenet-dc", summary, figures, "MobileNet-DC")
+    assert str(SHARED.resolve()) not in text and "- `7scenes:../shared/data/real/sevenscenes_redkitchen?" in text
+    assert "The image encoder is derived from the pretrained MobileNetV2 1.0" in text and "(Apache-2.0)" in text
+    assert "not part of it" not in text
