@@ -366,6 +366,52 @@ def require_verified(bundle: Bundle, allow: bool = False, report: Callable[[str]
     return bundle
 
 
+def weights_sha256(tensors: dict[str, np.ndarray]) -> str:
+    """sha256 over named tensors (names, dtypes as torch names them, shapes and bytes, in name order): the identity
+    of the weights a bundle was exported from (its manifest's model.weights_sha256), however the file was written."""
+    h = hashlib.sha256()
+    for name, t in sorted(tensors.items()):
+        t = np.asarray(t, order="C")  # (ascontiguousarray would make a 0-d tensor 1-d)
+        h.update(f"{name}|torch.{t.dtype.name}|{tuple(t.shape)}|".encode())
+        h.update(t.reshape(-1).view(np.uint8).tobytes())
+    return h.hexdigest()
+
+
+MODEL_WEIGHTS = "model.safetensors"  # a model folder's weights (export/model.py writes it)
+
+
+def find_source_model(bundle: Bundle, given: str | Path | None = None,
+                      model_folders: Iterable[str | Path] = ()) -> Path | None:
+    """The model folder `bundle` was exported from, for the commands that need the torch model (bench's
+    reference, replay's torch backend and report): `given` (--model) as it is; else the first model folder in the
+    bundle's checkout (BUNDLE/../../models/*) or in `model_folders` (folders of model folders) whose weights hash
+    to the manifest's model.weights_sha256; None when none does (or the manifest records no hash)."""
+    if given is not None:
+        return Path(given)
+    want = bundle.manifest.get("model", {}).get("weights_sha256")
+    if not want:
+        return None
+    from safetensors.numpy import load_file
+
+    roots = [bundle.path.resolve().parent.parent / "models", *(Path(f) for f in model_folders)]
+    seen: set[Path] = set()
+    for root in roots:
+        if not root.is_dir():
+            continue
+        # the folder named as the bundle first: bundles/NAME is usually exported from models/NAME
+        for folder in sorted(root.iterdir(), key=lambda p: (p.name != bundle.path.name, p.name)):
+            weights = folder / MODEL_WEIGHTS
+            if folder.resolve() in seen or not weights.is_file():
+                continue
+            seen.add(folder.resolve())
+            try:
+                if weights_sha256(load_file(str(weights))) == want:
+                    return folder
+            except Exception:  # noqa: BLE001 - an unreadable file is not the source model; the next may be
+                continue
+    return None
+
+
 def load_bundle(path: str | Path, check_hashes: bool = True) -> Bundle:
     """Open a bundle folder, refusing a wrong schema or any missing/altered file (BundleError, one line)."""
     folder = Path(path)

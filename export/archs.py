@@ -5,7 +5,6 @@ the contract of export/model.py (docs/BRING_YOUR_OWN_NETWORK.md): built as `Clas
 config.json saved beside its weights, whose `arch` field holds the name or path."""
 from __future__ import annotations
 
-import hashlib
 import importlib
 import os
 import sys
@@ -65,14 +64,11 @@ def build_network(cfg: Any, where: str = "--arch") -> torch.nn.Module:
 
 
 def weights_sha256(model: torch.nn.Module) -> str:
-    """sha256 over the state dict (names, dtypes, shapes and bytes, in name order): the identity of the weights
-    a bundle was exported from, independent of how the file was written."""
-    h = hashlib.sha256()
-    for name, t in sorted(model.state_dict().items()):
-        t = t.detach().cpu().contiguous()
-        h.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
-        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
-    return h.hexdigest()
+    """The identity of the weights a bundle was exported from (edge_runtime.bundle.weights_sha256 of the state
+    dict), independent of how the file was written."""
+    from proxytta_edge.edge_runtime.bundle import weights_sha256 as tensors_sha256
+
+    return tensors_sha256({k: t.detach().cpu().numpy() for k, t in model.state_dict().items()})
 
 
 def check_matches_bundle(model: torch.nn.Module, manifest: dict, model_dir: str, bundle_dir: str) -> None:

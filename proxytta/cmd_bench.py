@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from .defaults import DEFAULT_BUNDLE, DEFAULT_MODEL, SAMPLE_STREAM
+from .defaults import DEFAULT_BUNDLE, DEFAULT_MODEL, SAMPLE_STREAM, source_model
 
 BENCH_METHODS = ("none", "proxytta-fast", "proxytta")
 MODES = ("adapt-then-predict", "low-latency")
@@ -14,7 +14,8 @@ MODES = ("adapt-then-predict", "low-latency")
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bundle", default=str(DEFAULT_BUNDLE), help="bundle folder (default %(default)s)")
-    p.add_argument("--model", default=None, help=f"torch model for the reference (default {DEFAULT_MODEL})")
+    p.add_argument("--model", default=None, help="torch model for the reference (default: the model folder the "
+                   f"bundle was exported from, found by its weights' hash, else {DEFAULT_MODEL})")
     p.add_argument("--arch", default=None, help="the network the model folder must hold (edgedc, msgchn or "
                    "package.module:Class; default: what its config.json says)")
     p.add_argument("--data", default=SAMPLE_STREAM, help="frames to run on (default %(default)s)")
@@ -53,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
                         worker_frames=args.worker_frames, sizes=parse_sizes(args.size) if args.size else (),
                         settle_s=args.settle_s, parity_lr=args.parity_lr)
     bundle = load_bundle(args.bundle)
-    refs = TorchReferences(args.model or DEFAULT_MODEL, args.arch, bundle, compiled=args.compiled,
+    refs = TorchReferences(source_model(bundle, args.model), args.arch, bundle, compiled=args.compiled,
                            compile_backend=args.compile_backend)
     result = run_bench(opts, bundle, refs)
     print(format_bench(result))

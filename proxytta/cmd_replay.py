@@ -58,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
     from proxytta_edge.edge_runtime.report import write_report
     from proxytta_edge.edge_runtime.viewer import open_viewer
 
-    from .defaults import engine_factory, resolve_methods, set_threads, torch_factory
+    from .defaults import engine_factory, resolve_methods, set_threads, source_model, torch_factory
 
     if args.trials < 1:
         raise KitError(f"--trials must be at least 1, got {args.trials}")
@@ -85,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
                                     else None) if networks else [])
     methods = [BASELINE_METHODS[n] if n in BASELINE_METHODS else next(resolved) for n in names]  # the user's order
     m = bundle.manifest
-    model_dir = args.model or m.get("source_model") or DEFAULT_MODEL
+    model_dir = source_model(bundle, args.model)
     network_factory = engine_factory(bundle, args) if args.backend == "onnx" else torch_factory(model_dir, args, bundle)
 
     def factory(method, trial: int):

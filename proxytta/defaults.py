@@ -29,6 +29,15 @@ DEFAULT_MODEL = shipped("models")
 SAMPLE_STREAM = "synthetic:indoor?shift=fog&strength=0.6&frames=30&seed=2024"
 
 
+def source_model(bundle: Any, given: str | None = None) -> Path:
+    """The torch model a bundle was exported from, for bench, replay's torch backend and its report: `--model`,
+    else the model folder (in the bundle's checkout or beside the shipped default) whose weights the manifest
+    names, else the shipped default model (whose mismatch the torch side then names)."""
+    from proxytta_edge.edge_runtime.bundle import find_source_model
+
+    return find_source_model(bundle, given, [DEFAULT_MODEL.parent]) or DEFAULT_MODEL
+
+
 def add_engine_arguments(p: argparse.ArgumentParser, with_defaults: bool = True) -> None:
     """The engine options replay and bench share with run, from run's declaration (edge_runtime.run_options).
     `with_defaults=False` leaves unset options as None, so a config file can fill them in."""

@@ -149,3 +149,24 @@ def test_bench_command_smoke(tiny_bundle, tiny_model_dir, capsys):
     # the runtime-only worker never loaded the exporter, torch.onnx or sympy (what torch.optim / autograd pull in)
     for w in result["runtime_only"].values():
         assert not w["export_imported"] and not w["torch_onnx_imported"] and not w["sympy_imported"]
+
+
+def test_bench_and_replay_find_the_bundles_source_model_by_its_weights(tiny_bundle, tmp_path):
+    """Without --model: the model folder whose weights the manifest names (one function for bench and replay),
+    in the bundle's checkout (BUNDLE/../../models) before the shipped default."""
+    import shutil
+    from pathlib import Path
+
+    from proxytta_edge.defaults import DEFAULT_MODEL, REPO, source_model
+    from proxytta_edge.edge_runtime.bundle import load_bundle
+
+    assert source_model(load_bundle(REPO / "bundles" / "mobilenet-dc")) == REPO / "models" / "mobilenet-dc"
+    assert source_model(load_bundle(REPO / "bundles" / "default")) == REPO / "models" / "default"
+    shutil.copytree(tiny_bundle, tmp_path / "bundles" / "tiny")
+    save_model(*tiny_model(seed=1), tmp_path / "models" / "other")  # other weights: not it
+    shutil.copytree(tiny_bundle.parent / "model", tmp_path / "models" / "exported-from")
+    bundle = load_bundle(tmp_path / "bundles" / "tiny")
+    assert source_model(bundle) == tmp_path / "models" / "exported-from"
+    assert source_model(bundle, "given/by/--model") == Path("given/by/--model")
+    shutil.rmtree(tmp_path / "models" / "exported-from")
+    assert source_model(bundle) == DEFAULT_MODEL  # nothing matches: the default, whose mismatch bench names
