@@ -36,7 +36,7 @@ from proxytta_edge.adapters import open_source
 from proxytta_edge.adapters.errors import KitError
 
 from .bench import frame_flops, graph_feeds, matmul_peak_gflops, paired_share_of_peak, save_frames
-from .bundle import Bundle, load_bundle, require_verified, shared_thread_pool
+from .bundle import Bundle, check_input_size, load_bundle, require_verified, shared_thread_pool
 from .engine import Engine
 from .guard import GuardConfig
 from .methods import MethodSpec, methods_from_manifest
@@ -87,8 +87,7 @@ def parse_sizes(text: str) -> tuple[tuple[int, int], ...]:
             h, w = (int(v) for v in item.lower().split("x"))
         except ValueError:
             raise KitError(f"--size {text}: '{item}' is not HxW (e.g. 240x320)") from None
-        if h <= 0 or w <= 0 or h % 16 or w % 16:
-            raise KitError(f"--size {item}: height and width must be positive multiples of 16")
+        check_input_size(h, w, f"--size {item}")
         sizes.append((h, w))
     return tuple(sizes)
 

@@ -366,6 +366,20 @@ def require_verified(bundle: Bundle, allow: bool = False, report: Callable[[str]
     return bundle
 
 
+INPUT_MULTIPLE = 16  # a bundle's input height and width: the network downsamples to 1/16
+
+
+def check_input_size(height: int, width: int, where: str) -> None:
+    """KitError naming `where` (the flag) unless both are positive multiples of INPUT_MULTIPLE."""
+    if height <= 0 or width <= 0 or height % INPUT_MULTIPLE or width % INPUT_MULTIPLE:
+        def near(v: int) -> int:
+            return max(INPUT_MULTIPLE, INPUT_MULTIPLE * round(v / INPUT_MULTIPLE))
+
+        raise KitError(f"{where}: height {height} and width {width} must both be positive multiples of "
+                       f"{INPUT_MULTIPLE} (the network downsamples to 1/{INPUT_MULTIPLE}), e.g. "
+                       f"{near(height)}x{near(width)}")
+
+
 def weights_sha256(tensors: dict[str, np.ndarray]) -> str:
     """sha256 over named tensors (names, dtypes as torch names them, shapes and bytes, in name order): the identity
     of the weights a bundle was exported from (its manifest's model.weights_sha256), however the file was written."""
@@ -375,6 +389,31 @@ def weights_sha256(tensors: dict[str, np.ndarray]) -> str:
         h.update(f"{name}|torch.{t.dtype.name}|{tuple(t.shape)}|".encode())
         h.update(t.reshape(-1).view(np.uint8).tobytes())
     return h.hexdigest()
+
+
+def untuned_presets(bundle: Bundle, names: Iterable[str] | None = None) -> list[str]:
+    """The adapting methods this bundle runs (of `names`, default all) whose presets no sweep chose: no
+    `presets_chosen` record in the manifest (written by `proxytta tune` and carried by `export --presets-from`), so
+    they are the kit's built-in settings for the profile, not tuned on this model."""
+    from .methods import methods_from_manifest
+
+    m = bundle.manifest
+    chosen = m.get("presets_chosen") or {}
+    table = methods_from_manifest(m["presets"])
+    wanted = table if names is None else [n for n in names if n in table]
+    return [n for n in wanted if table[n].adapts and table[n].variant in m["variants"] and n not in chosen]
+
+
+def untuned_note(bundle: Bundle, names: Iterable[str] | None = None) -> str | None:
+    """One line for `info`, `export` and `replay` when some of the bundle's presets were never chosen by a sweep."""
+    untuned = untuned_presets(bundle, names)
+    if not untuned:
+        return None
+    lrs = sorted({bundle.manifest["presets"][n]["lr"] for n in untuned})
+    return (f"presets NOT TUNED: {', '.join(untuned)} on {bundle.path} {'was' if len(untuned) == 1 else 'were'} "
+            "never chosen by a sweep (the kit's "
+            f"built-in settings, lr {'/'.join(f'{v:g}' for v in lrs)}); choose them with `proxytta sweep` and "
+            "`proxytta tune --presets FILE`, then `proxytta export ... --presets-from FILE` (docs/SWEEPS.md)")
 
 
 MODEL_WEIGHTS = "model.safetensors"  # a model folder's weights (export/model.py writes it)

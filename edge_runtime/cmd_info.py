@@ -10,9 +10,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .bundle import load_bundle
+    import json
+
+    from .bundle import load_bundle, untuned_presets, untuned_note
     from .verify import info_json, info_text
 
     bundle = load_bundle(args.bundle)
-    print(info_json(bundle) if args.json else info_text(bundle))
+    if args.json:
+        doc = json.loads(info_json(bundle))
+        doc["presets_untuned"] = untuned_presets(bundle)
+        print(json.dumps(doc, indent=2))
+        return 0
+    print(info_text(bundle))
+    note = untuned_note(bundle)
+    if note:
+        print(f"\n{note}")
     return 0

@@ -25,8 +25,8 @@ import torch
 from proxytta_edge.adapters.atomic import atomic_path, atomic_write_text
 from proxytta_edge.adapters.errors import KitError
 from proxytta_edge.edge_runtime.bundle import (ADAPTER_FILE, BN_PREFIX, ENCODE_OUTPUTS, MANIFEST, NULL_FEATURE_FILE,
-                                               PARITY_FILE, SCHEMA, VARIANTS, graph_file, load_bundle,
-                                               ort_session, role_of, sha256_file)
+                                               PARITY_FILE, SCHEMA, VARIANTS, check_input_size, graph_file,
+                                               load_bundle, ort_session, role_of, sha256_file)
 from proxytta_edge.edge_runtime.methods import method_table
 
 from .hoist import hoist_into_encode, hoist_reusing
@@ -56,6 +56,7 @@ class ExportResult:
     manifest: dict[str, Any]
     checks: list  # edge_runtime.verify.Check
     seconds: float
+    presets_note: str | None = None  # where the presets came from, when not the kit's built-in ones (or why not)
 
     @property
     def ok(self) -> bool:
@@ -319,8 +320,10 @@ def export_bundle(model: EdgeDC, heads: ProxyHeads | None, height: int, width: i
     """Export a bundle folder; returns its path, manifest and the verify checks run on it. A bundle that fails
     the checks is kept beside `out` (OUT.failed, `ExportResult.path`) and `out` is left as it was, unless
     `force`.
-    `presets_from`: a bundle exported from the same weights whose tuned presets (and the record of what chose them)
-    the new bundle keeps, e.g. when a kit version re-exports a model in faster graph forms."""
+    `presets_from`: a bundle exported from the same weights, or a preset file (`proxytta tune --presets`), whose
+    presets (and the record of what chose them) the new bundle keeps; without it, those of the bundle at `out` when
+    it was exported from the same weights (carried_presets), e.g. when a kit version re-exports a model in faster
+    graph forms."""
     from tqdm import tqdm
 
     t0 = time.perf_counter()
@@ -331,14 +334,12 @@ def export_bundle(model: EdgeDC, heads: ProxyHeads | None, height: int, width: i
     if heads is None:
         raise KitError("the model folder has no proxy_heads.safetensors: proxy_target needs the proxy heads "
                        "(train stage b first)")
-    if height % 16 or width % 16 or height <= 0 or width <= 0:
-        raise KitError(f"--height {height} --width {width}: both must be positive multiples of 16 "
-                       "(the network downsamples to 1/16)")
+    check_input_size(height, width, f"--height {height} --width {width}")
     if (fp16 or int8_calib) and "fast" not in variants:
         raise KitError("--fp16 / --int8 make reduced-precision copies of the fast variant's predict graph: "
                        "export with --variant fast or both")
     out = Path(out)
-    carried = _tuned_presets(presets_from, model) if presets_from is not None else None
+    carried, presets_note = carried_presets(presets_from, out, model)
     parity_uri = parity_uri or default_parity_uri(height, width)
     steps = 3 + 3 * len(variants) + int(fp16) + int(bool(int8_calib)) + 2
     bar = tqdm(total=steps, desc="export", unit="step", disable=not progress, leave=True)
@@ -392,7 +393,8 @@ def export_bundle(model: EdgeDC, heads: ProxyHeads | None, height: int, width: i
         manifest = _manifest(model, heads, height, width, variants, ref, protos, staging, created, reduced)
         if carried is not None:
             manifest["presets"].update(carried["presets"])
-            manifest["presets_chosen"] = carried["presets_chosen"]
+            if carried["presets_chosen"]:
+                manifest["presets_chosen"] = carried["presets_chosen"]
         atomic_write_text(staging / MANIFEST, json.dumps(manifest, indent=2))
         bar.update()
         step("verify")
@@ -402,7 +404,7 @@ def export_bundle(model: EdgeDC, heads: ProxyHeads | None, height: int, width: i
         bar.close()
         for leftover in out.parent.glob(f".{out.name}.staging-{os.getpid()}"):
             shutil.rmtree(leftover, ignore_errors=True)
-    return ExportResult(path, manifest, checks, time.perf_counter() - t0)
+    return ExportResult(path, manifest, checks, time.perf_counter() - t0, presets_note)
 
 
 def failed_path(out: str | Path) -> Path:
@@ -430,7 +432,36 @@ def finish_bundle(staging: Path, out: Path, manifest: dict[str, Any], parity_uri
     return target, checks
 
 
-def _tuned_presets(source: str | Path, model: EdgeDC) -> dict[str, Any]:
+def carried_presets(presets_from: str | Path | None, out: Path, model: EdgeDC
+                    ) -> tuple[dict[str, Any] | None, str | None]:
+    """The presets (and the record of what chose them) a new export keeps, and a line saying so: those of
+    `presets_from` (a bundle exported from these very weights, or a preset file of `proxytta tune --presets`);
+    without it, those of the bundle at `out` that the export replaces, when it was exported from these weights.
+    (None, why) when nothing is carried: the kit's built-in presets."""
+    if presets_from is not None:
+        source = Path(presets_from)
+        if source.is_file():
+            return _file_presets(source), f"presets from {source}"
+        return _tuned_presets(source, model), f"presets from {source}"
+    if not (out / MANIFEST).is_file():
+        return None, None
+    try:
+        return _tuned_presets(out, model, flag=""), f"presets kept from {out}, the bundle this export replaces"
+    except KitError as exc:  # another model's bundle, or a damaged one: its presets do not apply
+        return None, f"the presets of {out} are not carried over ({exc})"
+
+
+def _file_presets(path: Path) -> dict[str, Any]:
+    """A preset file's presets and its `chosen` record (edge_runtime.presets: the file is checked field by field)."""
+    from proxytta_edge.edge_runtime.presets import load_presets
+
+    presets = {name: spec.to_dict() for name, spec in load_presets(path).items()}
+    chosen = json.loads(path.read_text()).get("chosen") or {}
+    return {"presets": presets,
+            "presets_chosen": {n: {**rec, "carried_from": str(path)} for n, rec in chosen.items() if n in presets}}
+
+
+def _tuned_presets(source: str | Path, model: EdgeDC, flag: str = "--presets-from ") -> dict[str, Any]:
     """The presets and presets_chosen of a bundle made from these very weights (presets are chosen on a model's
     predictions; graph forms that differ only by float rounding do not change them)."""
     from .archs import weights_sha256
@@ -438,7 +469,7 @@ def _tuned_presets(source: str | Path, model: EdgeDC) -> dict[str, Any]:
     src = load_bundle(source)
     want, got = weights_sha256(model), src.manifest.get("model", {}).get("weights_sha256")
     if got != want:
-        raise KitError(f"--presets-from {source}: exported from other weights (weights_sha256 {str(got)[:12]}…, this "
+        raise KitError(f"{flag}{source}: exported from other weights (weights_sha256 {str(got)[:12]}…, this "
                        f"model {want[:12]}…); presets chosen on one model do not carry over to another")
     chosen = {name: {**rec, "carried_from": str(source)} for name, rec in src.manifest.get("presets_chosen", {}).items()}
     return {"presets": src.manifest["presets"], "presets_chosen": chosen}

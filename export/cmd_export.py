@@ -1,5 +1,6 @@
 """`proxytta export --model DIR --height H --width W --out bundles/NAME [--variant fast|full|both] [--fp16]
-[--int8 --calib URI] [--opset N] [--parity URI]`: write a bundle (docs/BUNDLE.md) and check it."""
+[--int8 --calib URI] [--opset N] [--parity URI] [--presets-from BUNDLE|FILE]`: write a bundle (docs/BUNDLE.md)
+and check it."""
 from __future__ import annotations
 
 import argparse
@@ -32,8 +33,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--parity-frames", type=int, default=2,
                         help="frames whose inputs and torch outputs parity.safetensors keeps (about 3 MB each at "
                              "240x320; default 2)")
-    parser.add_argument("--presets-from", metavar="BUNDLE", help="keep the tuned presets of this bundle, exported from "
-                        "the same weights (checked), e.g. re-exporting bundles/default with a newer kit")
+    parser.add_argument("--presets-from", metavar="BUNDLE|FILE", help="the method presets: those of this bundle, "
+                        "exported from the same weights (checked), or of this preset file (proxytta tune --presets); "
+                        "default: those of the bundle at --out when it was exported from the same weights, else the "
+                        "kit's built-in ones (export then says which presets no sweep chose)")
     parser.add_argument("--force", action="store_true", help="put the bundle at --out even if its checks fail "
                         "(default: a failing bundle is kept beside it as OUT.failed and --out is left as it was)")
     parser.add_argument("--quiet", action="store_true", help="no progress display")
@@ -71,6 +74,9 @@ def run(args: argparse.Namespace) -> int:
     for why in refused:
         print(f"proxytta export: refused {why}", file=sys.stderr)
     print(format_table(result.checks))
+    if result.presets_note:
+        print(result.presets_note)
+    _warn_untuned(result.path)
     if refused:
         return 1
     if not result.ok:
@@ -81,3 +87,12 @@ def run(args: argparse.Namespace) -> int:
         return 1
     print(f"next:\n  proxytta verify {result.path}\n  proxytta info {result.path}\n  proxytta replay --bundle {result.path}")
     return 0
+
+
+def _warn_untuned(path) -> None:
+    """Loudly, on stderr: the presets of the written bundle that no sweep chose."""
+    from proxytta_edge.edge_runtime.bundle import load_bundle, untuned_note
+
+    note = untuned_note(load_bundle(path, check_hashes=False))
+    if note:
+        print(f"proxytta export: warning: {note}", file=sys.stderr)

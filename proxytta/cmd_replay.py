@@ -55,6 +55,7 @@ def run(args: argparse.Namespace) -> int:
     from proxytta_edge.edge_runtime.bundle import load_bundle, require_verified
     from proxytta_edge.edge_runtime.presets import load_presets
     from proxytta_edge.edge_runtime.replay import evaluate, format_robustness, format_table
+    from proxytta_edge.edge_runtime.run_options import bundle_methods
     from proxytta_edge.edge_runtime.report import write_report
     from proxytta_edge.edge_runtime.viewer import open_viewer
 
@@ -80,6 +81,10 @@ def run(args: argparse.Namespace) -> int:
                            f"corrupt_sparse): {args.data}")
     set_threads(args.threads)
     bundle = require_verified(load_bundle(args.bundle), allow=True, report=lambda s: print(s, file=sys.stderr))
+    known = [*bundle_methods(bundle, args.presets), *BASELINE_METHODS]  # every name --methods takes
+    for name in names:
+        if name not in known:
+            raise KitError(f"--methods: unknown method '{name}' (known: {', '.join(known)})")
     networks = ",".join(n for n in names if n not in BASELINE_METHODS)
     resolved = iter(resolve_methods(bundle, networks, args, presets=load_presets(args.presets) if args.presets
                                     else None) if networks else [])
@@ -107,6 +112,7 @@ def run(args: argparse.Namespace) -> int:
         if viewer is not None:
             viewer.close()
     result, shifted, rob = ev.clean, ev.corrupted, ev.robustness
+    _flag_untuned(bundle, names, args)
     if rob:
         print(format_robustness(rob))
     if args.report:
@@ -123,6 +129,22 @@ def run(args: argparse.Namespace) -> int:
             summary["robustness"] = rob
         print(json.dumps(summary))
     return 0
+
+
+def _flag_untuned(bundle, names: list[str], args: argparse.Namespace) -> None:
+    """Under the table: the replayed methods whose settings are the bundle's presets that no sweep chose (not
+    replaced by --presets FILE, nor by a method flag such as --lr)."""
+    from proxytta_edge.edge_runtime.bundle import untuned_note
+    from proxytta_edge.edge_runtime.presets import load_presets
+
+    from .defaults import METHOD_OVERRIDES
+
+    if any(getattr(args, k, None) is not None for k in METHOD_OVERRIDES):
+        return
+    replaced = set(load_presets(args.presets)) if args.presets else set()
+    note = untuned_note(bundle, [n for n in names if n not in replaced])
+    if note:
+        print(f"! {note}")
 
 
 def _embeddings(result, bundle, model_dir) -> dict | None:

@@ -338,3 +338,50 @@ def test_the_model_card_names_data_relatively_and_the_encoder_as_derived(tmp_pat
     assert str(SHARED.resolve()) not in text and "- `7scenes:../shared/data/real/sevenscenes_redkitchen?" in text
     assert "The image encoder is derived from the pretrained MobileNetV2 1.0" in text and "(Apache-2.0)" in text
     assert "not part of it" not in text
+
+
+# -- presets an export carries ------------------------------------------------------------------------------------
+def test_export_carries_the_presets_of_a_preset_file_and_of_the_bundle_it_replaces(tiny_bundle, tmp_path, capsys):
+    """--presets-from FILE (what `proxytta tune --presets` writes) sets the presets and their record; a re-export
+    over that bundle keeps them without the flag; the export says loudly which presets no sweep chose, and `info`
+    shows the same."""
+    import dataclasses
+
+    from proxytta_edge.edge_runtime.presets import presets_document
+
+    model_dir = tiny_bundle.parent / "model"
+    spec = dataclasses.replace(get_method("proxytta-fast"), lr=3e-3)
+    chosen = {"proxytta-fast": {"streams": [TINY_STREAM], "metric": "mae_mm", "value": 1.5, "setting": {"lr": 3e-3},
+                                "trials": 1}}
+    presets = tmp_path / "presets.json"
+    presets.write_text(presets_document({"proxytta-fast": spec}, chosen))
+    export = ["export", "--model", str(model_dir), "--height", "48", "--width", "64", "--variant", "fast",
+              "--parity", TINY_STREAM, "--quiet"]
+    out = tmp_path / "b"
+    assert main([*export, "--out", str(out), "--presets-from", str(presets)]) == 0
+    m = load_bundle(out).manifest
+    assert m["presets"]["proxytta-fast"]["lr"] == 3e-3 and m["presets_chosen"]["proxytta-fast"]["value"] == 1.5
+    assert m["presets_chosen"]["proxytta-fast"]["carried_from"] == str(presets)
+    err = capsys.readouterr().err
+    assert "warning: presets NOT TUNED: lz, lz-lsm on" in err  # the file chose proxytta-fast only
+    assert main([*export, "--out", str(out)]) == 0  # a re-export over it: its presets stay
+    text = capsys.readouterr().out
+    assert f"presets kept from {out}, the bundle this export replaces" in text
+    again = load_bundle(out).manifest
+    assert again["presets"]["proxytta-fast"] == m["presets"]["proxytta-fast"]
+    assert again["presets_chosen"]["proxytta-fast"]["value"] == 1.5
+    assert main(["info", str(tiny_bundle)]) == 0  # exported with the kit's built-in presets
+    info = capsys.readouterr().out
+    assert "presets NOT TUNED: bn-adapt-loss, lz, lz-lsm, proxytta-fast, proxytta on" in info, info[-400:]
+
+
+def test_a_bundle_of_other_weights_at_out_keeps_its_presets_to_itself(tiny_bundle, tmp_path, capsys):
+    from proxytta_edge.export.model import save_model
+
+    other = tmp_path / "other-model"
+    save_model(*tiny_model(seed=1), other)
+    out = tmp_path / "b"
+    shutil.copytree(tiny_bundle, out)
+    assert main(["export", "--model", str(other), "--height", "48", "--width", "64", "--variant", "fast",
+                 "--parity", TINY_STREAM, "--quiet", "--out", str(out)]) == 0
+    assert f"the presets of {out} are not carried over ({out}: exported from other weights" in capsys.readouterr().out
