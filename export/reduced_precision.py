@@ -51,7 +51,7 @@ def is_phase_move(node: Any, graph: Any) -> bool:
     """A DepthToSpace, or a ConvTranspose with a one-hot weight (ort_forms' form of it): values moved, not mixed."""
     from onnx import numpy_helper
 
-    from proxytta_edge.edge_runtime.bench import is_pixel_shuffle
+    from proxytta_edge.edge_runtime.bench.flops import is_pixel_shuffle
 
     if node.op_type == "DepthToSpace":
         return True

@@ -1,6 +1,7 @@
-"""`proxytta bench`: parses the options and runs edge_runtime/benchmark.py (what is timed and how is described
-there) with the torch reference of export/bench_reference.py, then prints the table (edge_runtime/bench_table.py)
-and, with --json, the same figures as one JSON object on the last line."""
+"""`proxytta bench`: parses the options and runs edge_runtime/bench/runner.py (what is timed and how is described
+there, and the parts of the bench in edge_runtime/bench/__init__.py) with the torch reference of
+export/timed_reference.py, then prints the table (edge_runtime/bench/table.py) and, with --json, the same figures
+as one JSON object on the last line."""
 from __future__ import annotations
 
 import argparse
@@ -29,8 +30,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="the runtime's predict graph (default %(default)s; the reference is float32)")
     p.add_argument("--worker-frames", type=int, default=8, help="frames of the runtime-only memory/start-up "
                    "process (default %(default)s)")
-    p.add_argument("--no-compiled", dest="compiled", action="store_false",
-                   help="skip the torch.compile reference (its compilation takes minutes on a small CPU)")
+    p.add_argument("--compiled", action=argparse.BooleanOptionalAction, default=False,
+                   help="also time the torch reference under torch.compile (off by default: its compilation takes "
+                        "minutes on a small CPU)")
     p.add_argument("--compile-backend", default="inductor", help="torch.compile backend of the compiled reference "
                    "(default %(default)s; 'eager' checks the code path without compiling)")
     p.add_argument("--size", default=None, metavar="HxW[,HxW...]",
@@ -43,10 +45,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from proxytta_edge.edge_runtime.bench_table import format_bench
-    from proxytta_edge.edge_runtime.benchmark import BenchOptions, parse_sizes, run_bench
+    from proxytta_edge.edge_runtime.bench.table import format_bench
+    from proxytta_edge.edge_runtime.bench.runner import BenchOptions, parse_sizes, run_bench
     from proxytta_edge.edge_runtime.bundle import load_bundle
-    from proxytta_edge.export.bench_reference import TorchReferences
+    from proxytta_edge.export.timed_reference import TorchReferences
 
     split = lambda text: tuple(t for t in text.split(",") if t)  # noqa: E731
     opts = BenchOptions(data=args.data, methods=split(args.methods), modes=split(args.modes), frames=args.frames,

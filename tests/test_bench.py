@@ -6,7 +6,7 @@ import onnx
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from proxytta_edge.edge_runtime.bench import graph_macs
+from proxytta_edge.edge_runtime.bench.flops import graph_macs
 from proxytta_edge.edge_runtime.engine import STAGES
 from proxytta_edge.export.model import save_model
 from proxytta_edge.cli import main
@@ -91,8 +91,8 @@ def tiny_model_dir(tmp_path_factory):
 def test_bench_command_smoke(tiny_bundle, tiny_model_dir, capsys):
     """10 frames (1 warm-up) so the monitored runtime meets its first probe frame (frame 9); no settle gap."""
     assert main(["bench", "--bundle", str(tiny_bundle), "--model", str(tiny_model_dir), "--data", TINY_STREAM,
-                 "--frames", "9", "--warmup", "1", "--threads", "1", "--worker-frames", "2", "--compile-backend",
-                 "eager", "--settle-s", "0", "--json"]) == 0
+                 "--frames", "9", "--warmup", "1", "--threads", "1", "--worker-frames", "2", "--compiled",
+                 "--compile-backend", "eager", "--settle-s", "0", "--json"]) == 0
     out = capsys.readouterr().out.strip().splitlines()
     result = json.loads(out[-1])
     text = "\n".join(out[:-1])
@@ -170,3 +170,28 @@ def test_bench_and_replay_find_the_bundles_source_model_by_its_weights(tiny_bund
     assert source_model(bundle, "given/by/--model") == Path("given/by/--model")
     shutil.rmtree(tmp_path / "models" / "exported-from")
     assert source_model(bundle) == DEFAULT_MODEL  # nothing matches: the default, whose mismatch bench names
+
+
+def test_new_user_mistakes_are_one_line_that_says_what_fits(tiny_bundle, capsys):
+    """An unknown method names every method replay takes (the no-network fills included); a size that is not a
+    multiple of 16 says the rule and a size that fits, for export and bench alike."""
+    assert main(["replay", "--bundle", str(tiny_bundle), "--methods", "none,nearset", "--quiet"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "unknown method 'nearset'" in err and err.endswith("lz-lsm, proxytta-fast, proxytta, "
+                                                                                    "nearest, linear)"), err
+    assert main(["bench", "--bundle", str(tiny_bundle), "--size", "100x130"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "must both be positive multiples of 16" in err and "e.g. 96x128" in err, err
+    assert main(["export", "--model", str(tiny_bundle.parent / "model"), "--height", "50", "--width", "64", "--out",
+                 str(tiny_bundle.parent / "never"), "--quiet"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "height 50 and width 64 must both be positive multiples of 16" in err and "e.g. 48x64" in err, err
+
+
+def test_bench_compiles_the_torch_reference_only_when_asked():
+    """The compiled reference's compilation takes minutes on a small CPU: `bench` leaves it out unless --compiled."""
+    from proxytta_edge.cli import build_parser
+
+    parse = build_parser().parse_args
+    assert parse(["bench"]).compiled is False
+    assert parse(["bench", "--compiled"]).compiled is True and parse(["bench", "--no-compiled"]).compiled is False

@@ -139,7 +139,7 @@ def test_info_prints_graphs_roles_presets_and_figures(bundle_dir: Path, capsys):
 _POOLED = """
 import json, sys
 import numpy as np
-from proxytta_edge.edge_runtime.bench import random_frame
+from proxytta_edge.edge_runtime.bench.worker import random_frame
 from proxytta_edge.edge_runtime.bundle import load_bundle, ort_session, shared_thread_pool, use_shared_thread_pool
 from proxytta_edge.edge_runtime.engine import Engine
 from proxytta_edge.edge_runtime.methods import get_method, methods_from_manifest
@@ -167,7 +167,7 @@ def test_the_shared_thread_pool_gives_the_same_adaptation_and_the_kit_sessions_j
     subprocess, because the pool is the process's for good. PROXYTTA_ORT_POOL=own keeps a pool per session."""
     import os
 
-    from proxytta_edge.edge_runtime.bench import random_frame
+    from proxytta_edge.edge_runtime.bench.worker import random_frame
     from proxytta_edge.edge_runtime.engine import Engine
     from proxytta_edge.edge_runtime.methods import get_method, methods_from_manifest
 

@@ -6,7 +6,7 @@ import onnxruntime as ort
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from proxytta_edge.edge_runtime.bench import graph_macs
+from proxytta_edge.edge_runtime.bench.flops import graph_macs
 from proxytta_edge.export.ort_forms import ort_friendly, phase_conv_weight, pixel_shuffle_weight
 
 

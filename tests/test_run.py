@@ -183,7 +183,7 @@ def test_replay_of_a_live_source_and_zero_frames_are_one_line(tiny_bundle, capsy
 
 
 def test_bench_worker_unknown_method_is_one_line(tiny_bundle):
-    out = subprocess.run([sys.executable, "-m", "proxytta_edge.edge_runtime.bench", "--bundle", str(tiny_bundle),
+    out = subprocess.run([sys.executable, "-m", "proxytta_edge.edge_runtime.bench.worker", "--bundle", str(tiny_bundle),
                                         "--method", "nope"], capture_output=True, text=True)
     err = out.stderr.strip().splitlines()
     assert out.returncode == 1 and len(err) == 1 and "unknown method 'nope'" in err[0]

@@ -89,7 +89,7 @@ def _side(median: float) -> dict:
 
 
 def test_bench_figure_draws_the_bench_json(tool, tmp_path, capsys):
-    """The picture of a `bench --json` line (the shape edge_runtime/benchmark.run_bench returns); a file that is not
+    """The picture of a `bench --json` line (the shape edge_runtime/bench/runner.run_bench returns); a file that is not
     one is refused with its name."""
     row = {"reference": _side(300.0), "compiled": _side(200.0), "runtime": _side(100.0),
            "monitor": {"frame_ms": {"median": 104.0, "mean": 106.0, "p95": 130.0}}}

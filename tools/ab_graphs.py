@@ -16,7 +16,7 @@ import numpy as np
 
 from common import OPT_LEVELS, frame_for
 
-from proxytta_edge.edge_runtime.bench import graph_feeds
+from proxytta_edge.edge_runtime.bench.flops import graph_feeds
 from proxytta_edge.edge_runtime.bundle import load_bundle
 
 

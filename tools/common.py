@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 
 from proxytta_edge.adapters import open_source
-from proxytta_edge.edge_runtime.bench import random_frame
+from proxytta_edge.edge_runtime.bench.worker import random_frame
 
 # --opt-level names → onnxruntime.GraphOptimizationLevel members
 OPT_LEVELS = {"disable": "ORT_DISABLE_ALL", "basic": "ORT_ENABLE_BASIC", "extended": "ORT_ENABLE_EXTENDED",

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 
-from proxytta_edge.edge_runtime.bench import graph_feeds
+from proxytta_edge.edge_runtime.bench.flops import graph_feeds
 from proxytta_edge.edge_runtime.bundle import load_bundle
 
 from common import OPT_LEVELS, frame_for

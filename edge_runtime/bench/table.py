@@ -1,4 +1,4 @@
-"""The console table of `proxytta bench`, drawn from the object `edge_runtime.benchmark.run_bench` returns (the
+"""The console table of `proxytta bench`, drawn from the object `runner.run_bench` returns (the
 same one `bench --json` prints), so the table and the JSON never disagree."""
 from __future__ import annotations
 

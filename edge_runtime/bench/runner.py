@@ -13,8 +13,8 @@ own cost is reported apart: per frame, and its stage on the probe frames. A pari
 on a few frames at a learning rate that visibly moves the weights (default 1e-2; the shipped presets' 2e-5 barely
 move them, so an MAE match there proves little) and compares the engine's adapted tensors with the reference's.
 
-The torch side is injected (`References`, implemented by export/bench_reference.py): edge_runtime never imports
-`export`. The runtime-only subprocess (`python -m proxytta_edge.edge_runtime.bench`) gives peak memory and start-up.
+The torch side is injected (`References`, implemented by export/timed_reference.py): edge_runtime never imports
+`export`. The runtime-only subprocess (worker.py) gives peak memory and start-up.
 
 Between two sides' frames the machine settles for `settle_s` (untimed): onnxruntime's shared pool keeps a worker
 spinning for up to ~60 ms after a run, and torch's OpenMP team spins after its parallel regions, so without the gap
@@ -35,13 +35,14 @@ import numpy as np
 from proxytta_edge.adapters import open_source
 from proxytta_edge.adapters.errors import KitError
 
-from .bench import frame_flops, graph_feeds, matmul_peak_gflops, paired_share_of_peak, save_frames
-from .bundle import Bundle, check_input_size, load_bundle, require_verified, shared_thread_pool
-from .engine import Engine
-from .guard import GuardConfig
-from .methods import MethodSpec, methods_from_manifest
-from .metrics import depth_metrics
-from .monitor import MonitorConfig
+from ..bundle import Bundle, check_input_size, load_bundle, require_verified, shared_thread_pool
+from ..engine import Engine
+from ..guard import GuardConfig
+from ..methods import MethodSpec, methods_from_manifest
+from ..metrics import depth_metrics
+from ..monitor import MonitorConfig
+from .flops import frame_flops, graph_feeds, matmul_peak_gflops, paired_share_of_peak
+from .worker import save_frames
 
 MODES = ("adapt-then-predict", "low-latency")
 HEADLINE = "proxytta-fast/adapt-then-predict"
@@ -219,7 +220,7 @@ def parity(opts: BenchOptions, bundle: Bundle, refs: References, spec: MethodSpe
 
 def _worker(opts: BenchOptions, bundle_path: str, method: str, frames_file: str) -> dict[str, Any]:
     """The runtime alone in a fresh interpreter: never imports `export` (the torch reference) nor a data source."""
-    cmd = [sys.executable, "-m", "proxytta_edge.edge_runtime.bench", "--bundle", bundle_path, "--method", method,
+    cmd = [sys.executable, "-m", "proxytta_edge.edge_runtime.bench.worker", "--bundle", bundle_path, "--method", method,
            "--frames", str(opts.worker_frames), "--threads", str(opts.threads), "--precision", opts.precision,
            "--frames-file", frames_file]
     done = subprocess.run(cmd, capture_output=True, text=True, check=False)
