@@ -240,8 +240,8 @@ class Service:
 
     def _open_outputs(self, manifest: dict[str, Any]) -> Any:
         """Each start writes into run folders of its own (RECORD/RUN, PREDICTIONS/RUN; RUN from the folders'
-        sequence, runs.py), so a restart never meets the last run's files; `append` continues the folders themselves (the recording's index, the predictions'
-        numbering after the highest one there)."""
+        sequence, runs.py), so a restart never meets the last run's files; `append` continues the folders
+        themselves (the recording's index, the predictions' numbering after the highest one there)."""
         from .outputs import LiveOutputs
         from .runs import next_run_id
 
@@ -396,8 +396,8 @@ class Service:
             s = self.run_counts()
             rec = f", {self.outputs.dropped} recorded frames dropped" if self.outputs and self.outputs.dropped else ""
             why = f" (stopped: {self.stop_reason})" if self.stop_reason else ""
-            view = f", viewer off after {self.viewer_failures} failures" if self.viewer_failures >= VIEWER_MAX_FAILURES \
-                else ""
+            off = self.viewer_failures >= VIEWER_MAX_FAILURES
+            view = f", viewer off after {self.viewer_failures} failures" if off else ""
             self._out(f"done: {self.processed} frames, {s['steps']} adaptation steps, {s['nan_steps']} dropped steps, "
                       f"{s['restores']} restores, {self.failures} failed frames{rec}{view}{why}")
         if self.opts.state and self.engine is not None and not saved and failure is None:

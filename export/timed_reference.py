@@ -1,6 +1,7 @@
-"""The torch reference as `proxytta bench` times it: the pure-torch reference (eager and under `torch.compile`) a bundle's
-runtime is timed against, its adapted weights named as the engine names them, and bundles exported for other input
-sizes. edge_runtime/bench/runner.py drives it through these three methods and never imports `export` itself."""
+"""The torch reference as `proxytta bench` times it: the pure-torch reference (eager and under `torch.compile`) a
+bundle's runtime is timed against, its adapted weights named as the engine names them, and bundles exported for
+other input sizes. edge_runtime/bench/runner.py drives it through these three methods and never imports `export`
+itself."""
 from __future__ import annotations
 
 from pathlib import Path
