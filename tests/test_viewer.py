@@ -184,13 +184,17 @@ def test_the_live_viewer_uses_the_running_engines_sessions(tiny_bundle, tmp_path
     live = LiveViewer(Viewer(str(tmp_path / "run.rrd")), service)
     sessions, logged = [], []
 
+    def alive() -> int:  # every onnxruntime session of this process (other tests' included)
+        gc.collect()
+        return sum(isinstance(o, ort.InferenceSession) for o in gc.get_objects())
+
     def view(n, frame, result):
         live(n, frame, result)
-        gc.collect()
-        sessions.append(sum(isinstance(o, ort.InferenceSession) for o in gc.get_objects()))
+        sessions.append(alive() - before)
         logged.append((frame, live.source_prediction(service.engine, frame).depth))
 
     service.viewer = view
+    before = alive()
     assert service.run() == 0
     live.close()
     engine = service.engine
