@@ -24,6 +24,7 @@ from .archs import build_network
 from .losses import loss_proxy, supervised_loss
 from .model import ContractNet, ModelConfig, save_model, to_tensors
 from .proxy import ProxyHeads
+from .shipped_paths import portable_uri
 from .train_augment import SparseAugment
 from .train_data import (MEMORY_FRAMES_MAX, BatchRecipe, LazyFrames, StepBatches, draw_batch, source_length,
                          step_loader, step_random)
@@ -454,7 +455,8 @@ def _train(preset: TrainPreset, out: Path, progress: bool, run: Any, place: Plac
     with on_cpu(place, model, heads):
         proxy_val = {"proxy_loss": proxy_loss(model, heads, val_bank)} if trained_heads else None
     figures = {"preset": asdict(preset), "train_frames": len(train_bank), "val_frames": len(val_bank),
-               "sources_used": train_bank.used, "val_sources_used": val_bank.used,
+               "sources_used": [portable_uri(u) for u in train_bank.used],
+               "val_sources_used": [portable_uri(u) for u in val_bank.used],
                "train_frames_per_source": [int(n) for n in np.diff(train_bank.offsets() + [len(train_bank)])],
                "train_weights": list(weights) if weights is not None else None,
                "loader": "memory" if isinstance(train_bank, FrameBank) else "stream", "workers": ctx.workers,
