@@ -31,8 +31,9 @@ The frames come back with source = this folder's URI (the recorded source is met
 their original index, t and K; native_sparse = True.
 
 Runs: a device service writes each start's frames into a run folder of its own inside the configured one,
-PATH/run-YYYYMMDDTHHMMSSZ (`new_run_id`), so a restart never meets a finished recording. `folder:PATH` reads a
-recording, or a folder of runs: every run in name (= start) order, one stream. `RecordingWriter(...,
+PATH/run-NNNNNN (numbered by edge_runtime/runs.py, never by the clock), so a restart never meets a finished
+recording. `folder:PATH` reads a recording, or a folder of runs: every run in start order (numbered runs by
+number, after any clock-named runs of an older kit), one stream. `RecordingWriter(...,
 append=True)` instead continues a recording in place: the index's partial tail line (a writer killed mid-append)
 is cut off and numbering resumes after the last committed frame.
 """
@@ -348,23 +349,18 @@ def _resume_index(folder: Path) -> tuple[int, str]:
     return last + 1, str(header.get("created", time.strftime("%Y-%m-%dT%H:%M:%S%z")))
 
 
-RUN_PREFIX = "run-"
+_NUMBERED_RUN = re.compile(r"^run-(\d+)$")
 
 
-def new_run_id(*parents: str | Path | None) -> str:
-    """A run id (run-YYYYMMDDTHHMMSSZ, UTC start time; -2, -3, ... within one second) free in every parent."""
-    base = RUN_PREFIX + time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
-    folders = [Path(p).expanduser() for p in parents if p]
-    run, k = base, 1
-    while any((f / run).exists() for f in folders):
-        k += 1
-        run = f"{base}-{k}"
-    return run
+def _start_order(run: Path) -> tuple[int, int, str]:
+    # numbered runs (edge_runtime/runs.py) by number; older clock-named runs came first, in name order
+    m = _NUMBERED_RUN.match(run.name)
+    return (1, int(m.group(1)), "") if m else (0, 0, run.name)
 
 
 def run_folders(path: Path) -> list[Path]:
-    """The runs of a folder of runs (sub-folders holding a recording), in name (= start) order."""
-    return sorted(p for p in path.iterdir() if p.is_dir() and (p / "recording.json").is_file())
+    """The runs of a folder of runs (sub-folders holding a recording), in start order."""
+    return sorted((p for p in path.iterdir() if p.is_dir() and (p / "recording.json").is_file()), key=_start_order)
 
 
 def read_index(path: Path, uri: SourceURI) -> tuple[list[dict], int, bool]:

@@ -141,6 +141,16 @@ def test_a_folder_of_runs_reads_as_one_stream_and_names_its_runs(tmp_path):
         open_source(f"folder:{tmp_path / 'empty'}")
 
 
+def test_numbered_runs_read_in_number_order_after_clock_named_ones(tmp_path):
+    """Name order would put run-000010 before run-000002's successors only by luck of padding, and an older kit's
+    clock-named run (run-2026...) after every numbered one: the stream follows the start order instead."""
+    old = _record(tmp_path / "run-20260101T000000Z", 1)
+    two, ten = _record(tmp_path / "run-000002", 1), _record(tmp_path / "run-0000010", 1)
+    src = open_source(f"folder:{tmp_path}")
+    assert src.info()["sensor"]["runs"] == ["run-20260101T000000Z", "run-000002", "run-0000010"]
+    assert [f.index for f in src] == [f.index for f in old + two + ten]
+
+
 def test_killed_writer_leaves_completed_frames(tmp_path):
     """A real crash: SIGKILL a process while it records, then read what it left."""
     code = f"""
