@@ -1,5 +1,7 @@
 """Common image corruptions (`?corrupt=NAME:SEVERITY` on any source): the 18 families of RoboDepth, which are
-ImageNet-C's 15 plus `dark`, `color_quant` and `iso_noise`, at severities 1-5.
+ImageNet-C's 15 plus `dark`, `color_quant` and `iso_noise`, at severities 1-5; and sensor shifts (SENSOR_SHIFTS:
+another camera's white balance, colour response, gamma, field of view or resolution, a rolling shutter,
+colour-to-depth misregistration; with `motion_blur`), each one fixed setting a stream, as a different rig gives.
 
 Written here with numpy + OpenCV rather than taken from a package: `imagecorruptions` 1.1.2 does not import with
 this environment's setuptools (it needs `pkg_resources`), and `albumentations` 2.0.8 runs but has no frost or
@@ -254,15 +256,94 @@ def iso_noise(img: Image, s: int, rng: np.random.Generator) -> Image:
     return img + lum + col - col.mean(axis=2, keepdims=True)
 
 
+# -- sensor shifts: another camera or rig than the source's (one setting a stream: no per-frame draw) -------
+def _linear(img: Image) -> Image:
+    return np.power(np.clip(img, 0, 1), 2.2)
+
+
+def _display(lin: Image) -> Image:
+    return np.power(np.clip(lin, 0, 1), 1 / 2.2)
+
+
+def white_balance(img: Image, s: int, rng: np.random.Generator) -> Image:
+    """A white balance set for another light: warm (tungsten-like) channel gains in linear intensity, renormalised
+    to keep the mean grey level."""
+    k = _level((0.08, 0.16, 0.25, 0.35, 0.5), s)
+    gains = np.array([1 + k, 1.0, 1 - k], np.float32)
+    return _display(_linear(img) * gains / gains.mean())
+
+
+# 3×3 colour matrices of a sensor whose primaries differ (rows: output R, G, B from input R, G, B), each row
+# summing to one so that greys stay grey: channels mixed towards their neighbours, then hue turned
+_RESPONSE_MIX = (0.06, 0.12, 0.2, 0.3, 0.42)
+
+
+def color_response(img: Image, s: int, rng: np.random.Generator) -> Image:
+    """Another camera's colour response: its primaries mixed (a 3×3 matrix applied in linear intensity) and its
+    tone curve flatter in the shadows and brighter in the highlights (an S-curve), as a second sensor's ISP makes."""
+    m = _level(_RESPONSE_MIX, s)
+    mix = np.array([[1 - m, m, 0.0], [0.0, 1 - m, m], [m, 0.0, 1 - m]], np.float32)
+    lin = np.clip(_linear(img) @ mix.T, 0, 1)
+    out = _display(lin)
+    strength = m * 1.5
+    return (1 - strength) * out + strength * (0.5 - 0.5 * np.cos(np.pi * out))
+
+
+def gamma(img: Image, s: int, rng: np.random.Generator) -> Image:
+    """A tone curve the source never used: the image raised to a power (> 1: a linear-output camera read as sRGB)."""
+    return np.power(np.clip(img, 0, 1), _level((1.3, 1.6, 2.0, 2.5, 3.0), s))
+
+
+def fov(img: Image, s: int, rng: np.random.Generator) -> Image:
+    """A colour camera with a narrower field of view registered as if it had the depth camera's: the image zoomed
+    about its centre, so that its edges drift from the depth edges towards the borders."""
+    zoom = _level((1.04, 1.08, 1.12, 1.18, 1.25), s)
+    h, w = img.shape[:2]
+    mat = cv2.getRotationMatrix2D(((w - 1) / 2, (h - 1) / 2), 0.0, zoom)
+    return cv2.warpAffine(img, mat, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+
+
+def low_res(img: Image, s: int, rng: np.random.Generator) -> Image:
+    """A lower-resolution colour sensor upsampled to the depth's grid (area down, bilinear up)."""
+    f = _level((1.5, 2.0, 3.0, 4.0, 6.0), s)
+    h, w = img.shape[:2]
+    small = cv2.resize(img, (max(1, round(w / f)), max(1, round(h / f))), interpolation=cv2.INTER_AREA)
+    return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+def rolling_shutter(img: Image, s: int, rng: np.random.Generator) -> Image:
+    """A rolling shutter during a pan: each row read later than the one above, so rows are shifted horizontally in
+    proportion to their height (a skew; zero at the middle row), px at a 240-pixel short side."""
+    skew = _level((4.0, 8.0, 12.0, 18.0, 26.0), s) * _scale(img)
+    h, w = img.shape[:2]
+    mat = np.float32([[1, skew / h, -skew / 2], [0, 1, 0]])
+    return cv2.warpAffine(img, mat, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+
+
+def misregistration(img: Image, s: int, rng: np.random.Generator) -> Image:
+    """Colour-to-depth misregistration beyond what training saw (up to 2 px there): the colour image shifted by a
+    constant offset (a calibration error), px at a 240-pixel short side, right and down."""
+    d = _level((3.0, 5.0, 8.0, 12.0, 16.0), s) * _scale(img)
+    h, w = img.shape[:2]
+    mat = np.float32([[1, 0, d], [0, 1, 0.5 * d]])
+    return cv2.warpAffine(img, mat, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+
+
+SENSOR_SHIFTS = ("white_balance", "color_response", "gamma", "fov", "low_res", "rolling_shutter", "misregistration",
+                 "motion_blur")
+
 CORRUPTIONS: dict[str, Corrupt] = {
     "brightness": brightness, "dark": dark, "fog": fog, "frost": frost, "snow": snow, "contrast": contrast,
     "defocus_blur": defocus_blur, "glass_blur": glass_blur, "motion_blur": motion_blur, "zoom_blur": zoom_blur,
     "elastic_transform": elastic_transform, "color_quant": color_quant, "gaussian_noise": gaussian_noise,
     "impulse_noise": impulse_noise, "shot_noise": shot_noise, "iso_noise": iso_noise, "pixelate": pixelate,
     "jpeg": jpeg,
+    "white_balance": white_balance, "color_response": color_response, "gamma": gamma, "fov": fov,
+    "low_res": low_res, "rolling_shutter": rolling_shutter, "misregistration": misregistration,
 }
 ALIASES = {"elastic": "elastic_transform", "jpeg_compression": "jpeg", "color_quantization": "color_quant",
-           "quantize": "color_quant", "low_light": "dark"}
+           "quantize": "color_quant", "low_light": "dark", "wb": "white_balance", "zoom": "fov",
+           "resolution": "low_res", "misregister": "misregistration"}
 
 
 def _to_u8(img: Image) -> np.ndarray:

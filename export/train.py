@@ -445,20 +445,10 @@ def train(preset: TrainPreset, out: str | Path, progress: bool = True) -> dict[s
     target_init = [p.detach().clone() for p in heads.target_projector.parameters()]
 
     def byol_step(i: int) -> torch.Tensor:
-        k = i - preset.seed * 1_000_003  # the step within the stage (Stage.run's numbering)
-        heads.tau = ema_rate(tau0, k, steps_b)
-        if k > 0:
-            heads.update_target()  # the EMA follows the previous optimiser step
-        heads.train()
-        rgb, sp, _gt = train_bank.batch(step_random(preset.seed, 2, i)[0], preset.batch, preset.crop,
-                                        sparse_aug=sparse_aug, misalign=preset.misalign)
-        with torch.no_grad():
-            f = model.encode(rgb, sp)
-            e = model.proxy_feature(model.adapt(f.image), f)
-            f0 = model.encode(model.null_image(rgb), sp)
-            e0 = model.proxy_feature(model.adapt(f0.image), f0)
-            q = heads.target(e)
-        return loss_proxy(heads.online(e0), q)
+        from .proxy_train import ByolSchedule, byol_loss
+
+        return byol_loss(model, heads, train_bank, preset, i, ByolSchedule(tau0, steps_b), ema_rate, step_random,
+                         sparse_aug)
 
     params_b = list(heads.projector.parameters()) + list(heads.predictor.parameters())
     Stage("b", out, preset.stage_b, log).run({"heads": heads}, params_b, byol_step,
@@ -506,15 +496,9 @@ def _read_log(path: Path) -> list[dict]:
 def proxy_loss(model: ContractNet, heads: ProxyHeads, bank: FrameBank) -> float:
     """The trained BYOL loss ℓproxy (2 − 2·cos, in [0, 4]) between the null-image prediction and the real-image
     target, mean over the bank's frames: the figure the official code's proxy gate (off below 0.3) reads."""
-    heads.eval()
-    model.eval()
-    losses = []
-    for rgb, sp in zip(bank.rgb, bank.sparse):
-        x, z = to_tensors(rgb, sp)
-        f, f0 = model.encode(x, z), model.encode(model.null_image(x), z)
-        losses.append(float(loss_proxy(heads.online(model.proxy_feature(model.adapt(f0.image), f0)),
-                                       heads.target(model.proxy_feature(model.adapt(f.image), f)))))
-    return float(np.mean(losses))
+    from .proxy_train import bank_frames, proxy_figures
+
+    return proxy_figures(model, heads, bank_frames(bank))["learned"]
 
 
 def ema_base_rate(tau: float, steps: int, moves: float = 3.0) -> float:

@@ -11,6 +11,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("data", "proxytta_edge.adapters.cmd_data", "inspect a source: `data info URI`, `data preview URI --out FILE.png`"),
     ("train", "proxytta_edge.export.cmd_train", "train a model on the source domain: stages 0 (pretrain), a (adaptation layer), b (proxy heads)"),
     ("sensitivity", "proxytta_edge.export.cmd_sensitivity", "the (I,z) / (I0,z) / (I,z0) sensitivity study of a model on a source"),
+    ("proxy-check", "proxytta_edge.export.cmd_proxy_check", "are a model's proxy heads fit for adaptation: learned vs trivial proxy, ℓproxy under image shifts, gradient ratio"),
     ("export", "proxytta_edge.export.cmd_export", "write a bundle (ONNX graphs with gradient graphs) for one input size"),
     ("verify", "proxytta_edge.edge_runtime.cmd_verify", "check a bundle: onnx.checker, parity with torch, finite differences"),
     ("info", "proxytta_edge.edge_runtime.cmd_info", "show a bundle: graphs, sizes, inputs/outputs by role, presets, figures"),

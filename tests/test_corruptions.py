@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from proxytta_edge.adapters import open_source
-from proxytta_edge.adapters.corruptions import CORRUPTIONS, Corruption, parse_list
+from proxytta_edge.adapters.corruptions import CORRUPTIONS, SENSOR_SHIFTS, Corruption, parse_list
 from proxytta_edge.adapters.errors import KitError
 from proxytta_edge.adapters.sparse import make_sampler
 
@@ -13,9 +13,9 @@ def _tum(real_data, query=""):
     return f"tum:{real_data / 'tum_fr1_desk'}?frames=0:2&size=120x160&sparse=uniform:0.02{query}"
 
 
-def test_all_eighteen_families_shift_a_real_frame_more_with_severity(real_data):
+def test_all_families_shift_a_real_frame_more_with_severity(real_data):
     clean = open_source(_tum(real_data))[1]
-    assert len(CORRUPTIONS) == 18
+    assert len(CORRUPTIONS) == 18 + len(SENSOR_SHIFTS) - 1  # motion_blur is both
     for name in CORRUPTIONS:
         diffs = []
         for sev in (1, 5):
@@ -83,3 +83,43 @@ def test_parse_list_and_aliases():
     assert Corruption.parse("FOG:4") == Corruption("fog", 4)
     with pytest.raises(ValueError):
         parse_list(" , ")
+
+
+def _edges_x(gray: np.ndarray) -> np.ndarray:
+    return np.abs(np.diff(gray.astype(np.float64), axis=1))
+
+
+def test_sensor_shifts_are_one_setting_a_stream_and_do_what_they_say(real_data):
+    """A camera's shift is the same on every frame (no per-frame draw), and each moves the image the way its
+    name says: colour balance changes the channel ratios, gamma darkens, geometry moves edges, low_res blurs."""
+    frames = [open_source(_tum(real_data))[i] for i in (0, 1)]
+    rgb = frames[1].rgb.astype(np.float64)
+    out = {}
+    for name in SENSOR_SHIFTS:
+        c = Corruption.parse(f"{name}:4")
+        a = c.apply(frames[1].rgb, c.rng(0, 0, 1)).astype(np.float64)
+        if name != "motion_blur":  # the RoboDepth family draws its direction per frame
+            np.testing.assert_array_equal(a, c.apply(frames[1].rgb, c.rng(0, 0, 7)))
+        out[name] = a
+    ratio = lambda x: x[..., 0].mean() / max(x[..., 2].mean(), 1e-6)  # noqa: E731
+    assert ratio(out["white_balance"]) > 1.2 * ratio(rgb)
+    assert abs(out["color_response"].mean() - rgb.mean()) < 0.25 * rgb.mean()  # colours, not exposure
+    assert np.abs(out["color_response"] - rgb).mean() > 3
+    assert out["gamma"].mean() < 0.8 * rgb.mean()
+    assert _edges_x(out["low_res"].mean(2)).mean() < 0.8 * _edges_x(rgb.mean(2)).mean()
+    # misregistration: the content moved right by the severity's 12 px and down by 6 (at 120 rows: 6 and 3)
+    shifted = out["misregistration"]
+    h, w = rgb.shape[:2]
+    errs = {(dx, dy): np.abs(shifted[20 + dy:h - 20 + dy, 20 + dx:w - 20 + dx] - rgb[20:h - 20, 20:w - 20]).mean()
+            for dx in range(0, 10) for dy in range(0, 6)}
+    assert min(errs, key=errs.get) == (6, 3), errs
+    # rolling shutter: no shift on the middle row, opposite shifts at the top and the bottom
+    rs = out["rolling_shutter"]
+    mid = rs.shape[0] // 2
+    np.testing.assert_allclose(rs[mid, 10:-10], rgb[mid, 10:-10], atol=2)
+    assert np.abs(rs[5] - rgb[5]).mean() > 2 and np.abs(rs[-6] - rgb[-6]).mean() > 2
+    # fov: the centre stays, the borders move
+    fv = out["fov"]
+    c = np.array(fv.shape[:2]) // 2
+    assert np.abs(fv[c[0] - 2:c[0] + 2, c[1] - 2:c[1] + 2] - rgb[c[0] - 2:c[0] + 2, c[1] - 2:c[1] + 2]).mean() < \
+        np.abs(fv[:10, :10] - rgb[:10, :10]).mean()
