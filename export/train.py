@@ -120,7 +120,7 @@ PRESETS: dict[str, TrainPreset] = {
         "tiny", size=(48, 64), crop=None, batch=4,
         train=["synthetic:indoor?frames=16&seed=1&size=48x64&sparse=uniform:0.02"],
         val=["synthetic:indoor?frames=4&seed=99&size=48x64&sparse=uniform:0.02"],
-        stage0=StageConfig(3, 10, 3e-3), stage_a=StageConfig(1, 4, 1e-3), stage_b=StageConfig(1, 4, 1e-3),
+        stage0=StageConfig(3, 10, 3e-3), stage_a=StageConfig(1, 4, 1e-3), stage_b=StageConfig(2, 40, 3e-3),
         model={"width": 8, "proxy_hidden": 32, "proxy_out": 32},
     ),
 }
