@@ -90,3 +90,28 @@ def test_proxy_check_cli_prints_the_figures_and_flags_untrained_heads(tiny, tmp_
     assert not res["fit"] and any("did not learn" in line for line in res["verdict"])
     assert main(["proxy-check", "--model", str(out), "--data", uri, "--shifts", "sunburn:3"]) == 1
     assert "unknown corruption 'sunburn'" in capsys.readouterr().err
+
+
+def test_byol_step_sees_the_photometrically_augmented_image(tiny, monkeypatch):
+    """With the preset's photometric augmentation the target branch encodes the augmented image of the step's
+    batch (stage 0's augmentation), the null-image branch a null image; without it the batch as drawn."""
+    import proxytta_edge.export.proxy_train as pt
+    from proxytta_edge.export.train import ema_rate, step_random
+    from proxytta_edge.export.train_augment import photometric
+
+    import copy
+
+    _out, model, heads, frames, _s = tiny
+    heads = copy.deepcopy(heads)  # the step moves the EMA target: not the module's heads
+    seen = []
+    real_features = pt.features
+    monkeypatch.setattr(pt, "features", lambda m, rgb, sp: (seen.append(rgb.clone()), real_features(m, rgb, sp))[1])
+    base = get_preset("tiny")
+    for photo in (False, True):
+        pt.byol_loss(model, heads, frames, replace(base, photometric=photo), 5, pt.ByolSchedule(0.99, 10), ema_rate,
+                     step_random)
+    rng, gen = step_random(base.seed, 2, 5)
+    rgb, _sp, _gt = frames.batch(rng, base.batch, base.crop)
+    torch.testing.assert_close(seen[0], rgb)
+    torch.testing.assert_close(seen[1], photometric(rgb, gen))
+    assert (seen[1] - seen[0]).abs().mean() > 0.01
