@@ -4,11 +4,15 @@ from __future__ import annotations
 import argparse
 import json
 
+# colour, tone, resolution and geometry shifts of another camera, and fog (a defined constant here: `--help` must
+# not import torch)
+DEFAULT_SHIFTS = ("white_balance:3", "color_response:3", "gamma:3", "low_res:3", "misregistration:3", "fog:3")
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", required=True, help="model folder with proxy_heads.safetensors")
     p.add_argument("--data", required=True, help="source URI with ground truth, e.g. tum:PATH?frames=0:20&size=240x320")
-    p.add_argument("--shifts", default=",".join(_default_shifts()),
+    p.add_argument("--shifts", default=",".join(DEFAULT_SHIFTS),
                    help="image shifts NAME:SEV, comma-separated (any --corruptions name; default: %(default)s)")
     p.add_argument("--method", default="proxytta-fast", help="the method whose weights the gradient ratio uses")
     p.add_argument("--bundle", default=None, help="read the method's weights from this bundle's presets "
@@ -16,12 +20,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--w-proxy", type=float, default=None, help="override the method's w_proxy")
     p.add_argument("--grad-frames", type=int, default=8, help="frames of --data for the gradient ratio")
     p.add_argument("--json", action="store_true", help="print the figures as one JSON object on the last line")
-
-
-def _default_shifts() -> tuple[str, ...]:
-    from .proxy_check import DEFAULT_SHIFTS
-
-    return DEFAULT_SHIFTS
 
 
 def _method(args: argparse.Namespace, profile: str):

@@ -18,8 +18,6 @@ from .model import ContractNet, to_tensors
 from .proxy import ProxyHeads
 from .proxy_train import proxy_figures
 
-DEFAULT_SHIFTS = ("white_balance:3", "color_response:3", "gamma:3", "low_res:3", "misregistration:3", "fog:3")
-
 
 def with_query(uri: str, query: str) -> str:
     return f"{uri}{'&' if '?' in uri else '?'}{query}"

@@ -13,7 +13,7 @@ def test_help_lists_every_subcommand():
     out = subprocess.run([sys.executable, "-m", "proxytta_edge.cli", "--help"], capture_output=True, text=True, check=True)
     for name in NAMES:
         assert f"    {name}" in out.stdout
-    assert set(NAMES) == {"data", "train", "sensitivity", "export", "verify", "info", "replay", "run", "record", "bench",
+    assert set(NAMES) == {"data", "train", "sensitivity", "proxy-check", "export", "verify", "info", "replay", "run", "record", "bench",
                           "sweep", "tune"}
 
 

@@ -11,7 +11,8 @@ import torch
 from proxytta_edge.export.model import load_model, save_model
 from proxytta_edge.export.proxy import ProxyHeads
 from proxytta_edge.export.proxy_check import gradient_ratio
-from proxytta_edge.export.proxy_train import bank_frames, proxy_figures, train_heads_cached
+from proxytta_edge.export.heads_retrain import train_heads_cached
+from proxytta_edge.export.proxy_train import bank_frames, proxy_figures
 from proxytta_edge.export.train import FrameBank, StageConfig, get_preset, train
 
 
@@ -115,3 +116,23 @@ def test_byol_step_sees_the_photometrically_augmented_image(tiny, monkeypatch):
     torch.testing.assert_close(seen[0], rgb)
     torch.testing.assert_close(seen[1], photometric(rgb, gen))
     assert (seen[1] - seen[0]).abs().mean() > 0.01
+
+
+def test_retrain_heads_tool_writes_heads_that_beat_the_trivial_proxy(tiny, tmp_path, capsys):
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    try:
+        import retrain_heads
+    finally:
+        sys.path.pop(0)
+    out, model, _heads, _frames, _s = tiny
+    dest = tmp_path / "h"
+    assert retrain_heads.main(["--model", str(out), "--preset", "tiny", "--out", str(dest), "--epochs", "1",
+                               "--steps", "60", "--lr", "3e-3", "--hidden", "48", "--cached", "32", "--vectors",
+                               "256", "--val", get_preset("tiny").train[0]]) == 0
+    summary = json.loads((dest / "heads_summary.json").read_text())
+    assert summary["hidden"] == 48 and summary["proxy_val"]["gain"] > 0.2, summary["proxy_val"]
+    assert not (dest / "model.safetensors").exists()  # the heads only: the backbone stays the model folder's
+    assert json.loads((dest / "config.json").read_text())["proxy_hidden"] == 48

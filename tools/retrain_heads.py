@@ -20,7 +20,8 @@ from pathlib import Path
 import torch
 
 from proxytta_edge.export.model import load_model
-from proxytta_edge.export.proxy_train import bank_frames, proxy_figures, train_heads, train_heads_cached
+from proxytta_edge.export.heads_retrain import train_heads, train_heads_cached
+from proxytta_edge.export.proxy_train import bank_frames, proxy_figures
 from proxytta_edge.export.train import FrameBank, StageConfig, get_preset
 
 
