@@ -139,7 +139,8 @@ PRESETS["mobilenet-dc"] = TrainPreset(
     "mobilenet-dc", train=["synthetic:indoor?frames=400&seed=1&size=240x320&sparse=harris", _MDC_7S,
                            _MDC_7S + "&trial=1", "graspnet:{real}/realsense_d435?size=240x320&sparse=harris"],
     val=registered(SOURCE_VAL), batch=8, stage0=StageConfig(6, 250, 1e-3), stage_a=StageConfig(1, 60, 5e-4),
-    stage_b=StageConfig(1, 100, 1e-3), model={"arch": "mobilenet-dc", "width": 32, "extra": {"output": "log"}},
+    stage_b=StageConfig(4, 300, 1e-3),
+    model={"arch": "mobilenet-dc", "width": 32, "proxy_hidden": 512, "extra": {"output": "log"}},
     loss="l1", photometric=True, misalign=2.0, adapter_init="identity", pretrained_lr=5e-5)
 # the camera recipe on registered 7-Scenes colour: does an image aligned with its depth teach the network to use it?
 PRESETS["camera-reg"] = replace(PRESETS["camera"], name="camera-reg", train=registered(SOURCE_TRAIN),
