@@ -24,6 +24,8 @@ from .archs import build_network
 from .losses import loss_proxy, supervised_loss
 from .model import ContractNet, ModelConfig, save_model, to_tensors
 from .proxy import ProxyHeads
+from .proxy_train import bank_frames, proxy_figures
+from .proxy_train import features as proxy_features
 from .shipped_paths import portable_uri
 from .train_augment import SparseAugment
 from .train_data import (MEMORY_FRAMES_MAX, BatchRecipe, LazyFrames, StepBatches, draw_batch, source_length,
@@ -301,10 +303,11 @@ def warm_start(model: torch.nn.Module, model_dir: Path, every: bool = False) -> 
 
 def stage_recipe(preset: TrainPreset, stage: int, sparse_aug: SparseAugment | None, weights, world: int
                  ) -> BatchRecipe:
-    """How stage `stage` (0, 1 = a, 2 = b) draws its batches; photometric changes in the supervised stages."""
+    """How stage `stage` (0, 1 = a, 2 = b) draws its batches. Photometric changes in every stage where the preset
+    asks for them: in stage b the target sees cameras that differ in colour and exposure, the null-image branch cannot."""
     sampling = preset.sampling if preset.sampling != "auto" else ("per-step" if world == 1 else "per-sample")
     return BatchRecipe(preset.batch, preset.crop, preset.seed, stage, sparse_aug, preset.misalign,
-                       photometric=stage < 2 and (preset.augment or preset.photometric), weights=weights,
+                       photometric=preset.augment or preset.photometric, weights=weights,
                        sampling=sampling)
 
 
@@ -490,10 +493,7 @@ def train_heads(preset: TrainPreset, model: ContractNet, heads: ProxyHeads, val_
         heads.train()
         rgb, sp, _gt = batch  # the stage's batch of step i (train_data.StepBatches, stream key 2)
         with torch.no_grad():
-            f = model.encode(rgb, sp)
-            e = model.proxy_feature(model.adapt(f.image), f)
-            f0 = model.encode(model.null_image(rgb), sp)
-            e0 = model.proxy_feature(model.adapt(f0.image), f0)
+            e, e0 = proxy_features(model, rgb, sp)
             q = heads.target(e)
         return loss_proxy(heads.online(e0), q)
 
@@ -534,15 +534,7 @@ def _read_log(path: Path) -> list[dict]:
 def proxy_loss(model: ContractNet, heads: ProxyHeads, bank: FrameBank) -> float:
     """The trained BYOL loss ℓproxy (2 − 2·cos, in [0, 4]) between the null-image prediction and the real-image
     target, mean over the bank's frames: the figure the official code's proxy gate (off below 0.3) reads."""
-    heads.eval()
-    model.eval()
-    losses = []
-    for rgb, sp in zip(bank.rgb, bank.sparse):
-        x, z = to_tensors(rgb, sp)
-        f, f0 = model.encode(x, z), model.encode(model.null_image(x), z)
-        losses.append(float(loss_proxy(heads.online(model.proxy_feature(model.adapt(f0.image), f0)),
-                                       heads.target(model.proxy_feature(model.adapt(f.image), f)))))
-    return float(np.mean(losses))
+    return proxy_figures(model, heads, bank_frames(bank))["learned"]
 
 
 def ema_base_rate(tau: float, steps: int, moves: float = 3.0) -> float:
