@@ -11,20 +11,20 @@ constant per frame (encoder features, loss masks, edge weights) once a frame.
 Safety at batch 1 (guard.py, monitor.py): a frame with fewer than `min_sparse_points` sparse points is predicted
 with the current weights and not adapted on ("sparse-skip"); a frame whose updated weights fit it worse than the
 weights it started from (judged on the delivered prediction, so at one inner step too; in low-latency mode the last
-update is judged by the next frame's first step) is undone; any exception inside a frame restores the frame's start
-(weights, BN statistics, Adam's moments and step) before it propagates; a divergence or collapse rolls back to the
-last good snapshot (taken while the loss is stable), or resets to the source when that fails too; on probe frames
-the accuracy monitor tests adapted against source on held-out sparse points, and resets and pauses adaptation when
-it is significantly worse (docs/SAFETY.md).
+update is judged on the next frame, its weights and the ones before it on that frame's constants) is undone; any
+exception inside a frame restores the frame's start (weights, BN statistics, Adam's moments and step, the monitor,
+the guard, a pending low-latency update), or the source weights when the monitor had already acted on it; a
+divergence or collapse rolls back to the last good snapshot (taken while the loss is stable), or resets to the
+source when that fails too; on probe frames the accuracy monitor tests what adaptation carried in (the frame's
+first forward) against the source weights on held-out tiles, and pauses adaptation, or resets it, when it is
+significantly worse (docs/SAFETY.md).
 
 Full variant BatchNorm (methods.py): the decoder BNs normalise with (1−α_t)·running + α_t·frame statistics; the
 engine feeds the running statistics and α_t and, for methods that track them, carries the predict pass's mixture
 over to the next frame (DUA), exactly as export/reference.py does.
 
-Performance notes (measured with `proxytta bench`): the torch side runs its few small ops (a 3×3 conv and its
-weight gradient, ~1 ms) on one thread, because torch's OpenMP team on a busy small CPU stalls at every barrier
-(the layer's conv took 30 ms with 2 threads, 1.2 ms with 1, while another process held the cores); Adam and
-the layer's backward avoid torch.optim and torch.autograd.backward's imports (optimizer.py).
+The torch side runs its few small ops on one thread (`layer_threads`), and Adam and the layer's backward avoid
+torch.optim's and torch.autograd.backward's imports (optimizer.py); why: docs/PERFORMANCE.md.
 """
 from __future__ import annotations
 
@@ -42,7 +42,7 @@ from .bundle import (BN_ALPHA, BN_BATCH_PREFIX, BN_PREFIX, BN_STAT_SUFFIXES, FEA
 from .guard import DivergenceGuard, Event, GuardConfig, fit_loss
 from .layer import make_adaptation_layer
 from .methods import MethodSpec
-from .monitor import AccuracyMonitor, MonitorConfig
+from .monitor import PAUSE, RESET, AccuracyMonitor, MonitorConfig
 from .optimizer import Adam, backward, backward_function, torch_threads
 from .results import EngineStats, Frame, FrameResult
 from .statefile import StateError, load_engine_state, save_engine_state
@@ -118,7 +118,7 @@ class Engine:
             raise _kit_error(f"{bundle.path}: its full variant normalises with one frame's batch statistics only; "
                              f"method '{method.name}' (bn {method.bn}, momentum {method.bn_momentum:g}) needs a bundle "
                              "exported by this kit version (re-export it)")
-        self.frames_adapted = 0  # the BN momentum schedule's t
+        self.bn_schedule_t = 0  # the BN momentum schedule's t
         self.params = [p for p in list(self.layer.parameters()) + list(self.bn.values()) if p.requires_grad]
         self.weights = {k: np.array(v, np.float32) for k, v in
                         (("w_z", method.w_z), ("w_sm", method.w_sm), ("w_proxy", method.w_proxy),
@@ -131,7 +131,8 @@ class Engine:
         self._step_ms: float | None = None  # running estimate of one inner step, for the frame budget
         self._predict_ms: float | None = None
         self.clock = 0  # frames processed since the source weights (a resumed engine continues it): the schedule
-        self._pending: tuple[dict[str, Any], float, int] | None = None  # low-latency: the update the next frame judges
+        self._pending: dict[str, Any] | None = None  # low-latency: the update the next frame judges (its start)
+        self._action: str | None = None  # what the monitor did on the frame being processed (monitor.PAUSE / RESET)
         self.resume_note: str | None = None
         self.backward_api = backward_function()[1]  # the private autograd call self-tested once, or the public one
 
@@ -167,7 +168,7 @@ class Engine:
         the monitor's pause and back-off are kept. With `frame`, the event it records."""
         self._load_weights(self._source)
         self.optimizer = self._make_optimizer()
-        self.frames_adapted = 0
+        self.bn_schedule_t = 0
         self.guard.clear()
         self.monitor.forget_window()
         self._pending = None
@@ -176,13 +177,43 @@ class Engine:
     def _full_snapshot(self) -> dict[str, Any]:
         """Weights, statistics, Adam's state (moments and step) and the schedule position."""
         opt = copy.deepcopy(self.optimizer.state) if self.optimizer is not None else None
-        return {"weights": self._snapshot(), "optimizer": opt, "frames_adapted": self.frames_adapted}
+        return {"weights": self._snapshot(), "optimizer": opt, "bn_schedule_t": self.bn_schedule_t}
 
     def _restore_snapshot(self, snap: dict[str, Any]) -> None:
         self._load_weights(snap["weights"])
         if self.optimizer is not None:
             self.optimizer.state = copy.deepcopy(snap["optimizer"])
-        self.frames_adapted = snap["frames_adapted"]
+        self.bn_schedule_t = snap["bn_schedule_t"]
+
+    def _frame_snapshot(self) -> dict[str, Any]:
+        """All a frame may change but its counters: the weights with Adam and the schedule, the monitor, the guard
+        and a pending low-latency update; what an exception inside the frame restores."""
+        return {"state": self._full_snapshot(), "monitor": self.monitor.snapshot(), "guard": self.guard.snapshot(),
+                "pending": self._pending}
+
+    def _undo_frame(self, snap: dict[str, Any]) -> None:
+        """A frame failed: back to its start; when the monitor had acted on it, the action stands and the source
+        weights predict (never the weights it rejected)."""
+        acted, monitor = self._action, self.monitor.snapshot()
+        self._restore_snapshot(snap["state"])
+        self.guard.restore(snap["guard"])
+        self._pending = snap["pending"]
+        if acted:
+            self.monitor.restore(monitor)
+            self.reset()
+        else:
+            self.monitor.restore(snap["monitor"])
+        if self.optimizer is not None:
+            self.optimizer.param_groups[0]["lr"] = self.method.lr * self.monitor.lr_scale
+
+    def _start_afresh(self) -> None:
+        """Exactly as a newly built engine: source weights, a new optimiser, monitor, guard and counters, the
+        clock and the budget estimates at zero."""
+        self.monitor = AccuracyMonitor(self.monitor.config)
+        self.guard = DivergenceGuard(self.guard.config)
+        self.stats = EngineStats()
+        self.clock, self._step_ms, self._predict_ms = 0, None, None
+        self.reset()
 
     def _event(self, frame: int, kind: str, detail: str) -> Event:
         ev = Event(frame, kind, detail)
@@ -205,7 +236,7 @@ class Engine:
             self.resume_note = load_engine_state(self, path)
         except (StateError, KeyError, RuntimeError, ValueError, TypeError) as exc:
             self.resume_note = None
-            self.reset()
+            self._start_afresh()  # a load that failed half-way leaves nothing of the file behind
             msg = f"{exc}; using the source weights" if isinstance(exc, StateError) else \
                 f"{path}: state does not fit this bundle ({type(exc).__name__}: {exc}); using the source weights"
             self._event(self.stats.frames, "state-load-failed", msg)
@@ -222,27 +253,33 @@ class Engine:
     def _process(self, rgb: np.ndarray, sparse: np.ndarray, index: int) -> FrameResult:
         t_frame, clock = time.perf_counter(), self.clock
         timings, events = dict.fromkeys(STAGES, 0.0), []
-        probe = self.method.adapts and self.monitor.is_probe(clock)
-        # the held-out points leave the input, so the loss constants never see them either
-        sparse_in, held = self.monitor.split(np.asarray(sparse, np.float32)) if probe else (sparse, None)
-        frame = self._encode(rgb, sparse_in, timings)
-        skip = self._skip_reason(sparse_in, clock, index, events)
-        start = self._full_snapshot() if self.method.adapts else None
+        sparse = np.asarray(sparse, np.float32)
+        start = self._frame_snapshot() if self.method.adapts else None
+        self._action = None
         try:  # any exception inside the frame leaves the engine as the frame found it
-            steps, losses, depth, out = self._adapt_and_predict(frame, skip, index, t_frame, timings, events)
-            depth = self._checked(depth, frame, skip, steps, index, events)
+            skip = self._skip_reason(sparse, clock, index, events)
+            probe = skip is None and self.monitor.is_probe(clock)
+            # the held-out tiles leave the input, so the loss constants never see them either
+            sparse_in, held = self.monitor.split(sparse) if probe else (sparse, None)
+            probe = probe and bool((held >= 0).any())
+            frame = deliver = self._encode(rgb, sparse_in, timings)
+            if probe and self.mode == "adapt-then-predict":  # what the frame delivers sees every sparse point
+                t = time.perf_counter()
+                deliver = self._encode(rgb, sparse, {})
+                timings["monitor"] += _ms(t)
+            steps, losses, depth, out, carried = self._adapt_and_predict(frame, deliver, skip, index, t_frame,
+                                                                         timings, events)
+            depth = self._checked(depth, deliver, skip, steps, index, events)
             monitor = None
             if probe:
                 t = time.perf_counter()
-                monitor = self._probe(depth, frame, sparse, held, index, skip, events)
-                # what the frame delivers sees every sparse point: the held-out ones only had to stay out of the
-                # loss and of the scored pass (predicting from 80 % of the points made every probe frame worse:
-                # +2.8 % MAE on tum_fr1_rpy_late for every adapting method, whatever its lr)
-                depth = self._predict(self._encode(rgb, sparse, {}))[0][0, 0]
-                timings["monitor"] = _ms(t)
+                monitor = self._probe(carried, frame, sparse, held, index, events)
+                if self._action:  # the weights that predicted this frame were just rejected
+                    depth = self._predict(deliver, source=True)[0][0, 0]
+                timings["monitor"] += _ms(t)
         except BaseException:
             if start is not None:
-                self._restore_snapshot(start)
+                self._undo_frame(start)
             raise
         self.clock += 1
         self.stats.frames += 1
@@ -278,23 +315,27 @@ class Engine:
             return "paused"
         return None
 
-    def _adapt_and_predict(self, frame: Frame, skip: str | None, index: int, t_frame: float,
+    def _adapt_and_predict(self, frame: Frame, deliver: Frame, skip: str | None, index: int, t_frame: float,
                            timings: dict[str, float], events: list[Event]
-                           ) -> tuple[int, dict[str, float], np.ndarray, dict[str, np.ndarray] | None]:
-        """The inner steps, the undo and the delivered prediction: (steps kept, losses of the last step, depth
-        1×1×H×W, the outputs of the pass that predicted it)."""
+                           ) -> tuple[int, dict[str, float], np.ndarray, dict[str, np.ndarray] | None, np.ndarray | None]:
+        """The inner steps (on `frame`), the undo and the delivered prediction (from `deliver`'s encoding): (steps
+        kept, losses of the last step, depth 1×1×H×W, the outputs of the pass that predicted it, the first step's
+        depth: what the weights carried into the frame predict, None without steps)."""
+        if skip == "paused":  # adaptation paused: the source weights predict, the adapted ones wait unchanged
+            depth, out = self._timed_predict(deliver, timings, source=True)
+            return 0, {}, depth, out, None
         n_steps = self._planned_steps(index, t_frame, events) if skip is None else 0
-        steps, losses, first_fit, depth, out = 0, {}, None, None, None
+        steps, losses, first_fit, depth, out, carried = 0, {}, None, None, None, None
         if n_steps:
             start, steps, losses, first_out, last_out = self._steps(frame, n_steps, index, timings, events)
-            first_fit = self._fit(first_out["depth"], frame)
+            first_fit, carried = self._fit(first_out["depth"], frame), first_out["depth"]
             if self.mode == "low-latency" and steps:
                 # the last step's forward is the prediction (weights after steps 1..n-1, judged below); the
-                # last update itself is first seen, and judged, by the next frame's first step
-                self._pending = (start, first_fit, index)
+                # last update itself is first seen, and judged, by the next frame
+                self._pending = start
                 depth, out = last_out["depth"], last_out
         if depth is None:
-            depth, out = self._timed_predict(frame, timings)
+            depth, out = self._timed_predict(deliver, timings)
         why = self.guard.check_delivered(first_fit, self._fit(depth, frame)) if steps else None
         if why:
             self._restore_snapshot(start)  # weights, statistics and Adam state as the frame found them
@@ -302,15 +343,15 @@ class Engine:
             self.stats.frames_undone += 1
             events.append(self._event(index, "frame-undone", f"{why}; its {steps} steps undone"))
             steps = 0
-            depth, out = self._timed_predict(frame, timings)
+            depth, out = self._timed_predict(deliver, timings)
         elif steps and (why := self.guard.check_loss(losses.get("loss", float("nan")))):
             events.append(self._recover(index, "divergence", why))
             steps = 0
-            depth, out = self._timed_predict(frame, timings)
+            depth, out = self._timed_predict(deliver, timings)
         if skip is None:
             self._carry_bn_statistics(out)
-            self.frames_adapted += 1
-        return steps, losses, depth, out
+            self.bn_schedule_t += 1
+        return steps, losses, depth, out, carried
 
     def _steps(self, frame: Frame, n_steps: int, index: int, timings: dict[str, float], events: list[Event]
                ) -> tuple[dict[str, Any], int, dict[str, float], dict[str, np.ndarray], dict[str, np.ndarray]]:
@@ -346,26 +387,29 @@ class Engine:
         return a, dict(zip(self._adapt_outputs, out))
 
     def _judge_pending(self, out: dict[str, np.ndarray], frame: Frame, index: int, events: list[Event]) -> bool:
-        """Low-latency mode: the previous frame's last update is first seen here (this frame's first forward);
-        undo that frame when it fits worse than the weights that frame started from. True when undone."""
+        """Low-latency mode: the previous frame's last update is first seen here (this frame's first forward).
+        Undo that frame when its weights fit this frame worse than the weights that frame started from, both on
+        this frame's constants (one predict pass with the start weights). True when undone."""
         pending, self._pending = self._pending, None
         if pending is None:
             return False
-        snap, fit_before, at = pending
+        current = self._full_snapshot()
+        self._restore_snapshot(pending)
+        fit_before = self._fit(self._predict(frame)[0], frame)
         why = self.guard.check_delivered(fit_before, self._fit(out["depth"], frame))
         if not why:
+            self._restore_snapshot(current)
             return False
-        self._restore_snapshot(snap)
         self.stats.frames_undone += 1
         self.stats.frames_adapted -= 1
-        events.append(self._event(index, "frame-undone", f"frame {at}'s update, seen by frame {index}: {why}"))
+        events.append(self._event(index, "frame-undone", f"frame {index - 1}'s update, seen by frame {index}: {why}"))
         return True
 
     def _checked(self, depth: np.ndarray, frame: Frame, skip: str | None, steps: int, index: int,
                  events: list[Event]) -> np.ndarray:
         """The collapse check on what the frame delivers (H×W), and the last-good snapshot when due."""
         depth = depth[0, 0]
-        if skip in (None, "paused"):  # a frame without points predicts the prior: not the weights' fault
+        if skip is None:  # a frame without points predicts the prior, a paused one the source: not the weights' fault
             why = self.guard.check_prediction(depth, self.profile["min_depth"], self.profile["max_depth"])
             if why:
                 events.append(self._recover(index, "collapse", why))
@@ -375,27 +419,34 @@ class Engine:
                 self.stats.snapshots += 1
         return depth
 
-    def _probe(self, depth: np.ndarray, frame: Frame, sparse: np.ndarray, held: np.ndarray, index: int,
-               skip: str | None, events: list[Event]) -> dict[str, float]:
-        """Score adapted and source predictions on the held-out points (monitor.py decides); reset to the
-        source and pause when the monitor acts."""
+    def _probe(self, carried: np.ndarray | None, frame: Frame, sparse: np.ndarray, labels: np.ndarray, index: int,
+               events: list[Event]) -> dict[str, float]:
+        """Score what adaptation carried in (the first step's prediction, or the current weights' when the frame
+        ran no step) against the source weights, on the held-out tiles of the same input (one predict pass);
+        monitor.py decides; pause, or reset to the source and pause, when it acts."""
+        if carried is None:
+            carried = self._predict(frame)[0]
         source_depth = self._predict(frame, source=True)[0][0, 0]
-        h = held.reshape(depth.shape)
-        ea, es = self.monitor.score(depth, source_depth, sparse, h)
-        figures = {"heldout_err_adapted_mm": float(ea.mean()) if ea.size else float("nan"),
-                   "heldout_err_source_mm": float(es.mean()) if es.size else float("nan"),
-                   "heldout_points": float(h.sum())}
+        adapted = carried[0, 0]
+        ea, es = self.monitor.score(adapted, source_depth, sparse.reshape(adapted.shape), labels)
+        figures = {"heldout_err_adapted_mm": float(ea.mean()), "heldout_err_source_mm": float(es.mean()),
+                   "heldout_points": float((labels >= 0).sum()), "heldout_tiles": float(ea.size)}
         self.stats.monitor_probes += 1
-        if skip is not None:  # while paused the weights are the source's: nothing to learn from the comparison
-            return figures
         decision = self.monitor.record(ea, es, self.clock)
-        figures.update(heldout_p=decision["heldout_p"], heldout_worse_share=decision["heldout_worse_share"],
-                       monitor_action=float(decision["act"] is not None))
-        if decision["act"]:
+        figures.update(heldout_p=decision["heldout_p"], heldout_p_margin=decision["heldout_p_margin"],
+                       heldout_worse_share=decision["heldout_worse_share"],
+                       monitor_action={None: 0.0, PAUSE: 1.0, RESET: 2.0}[decision["act"]])
+        self._action = decision["act"]
+        if decision["act"] == RESET:
             self.stats.monitor_actions += 1
-            self.stats.restores += 1
-            events.append(self.reset(index, f"{decision['act']}; source weights restored", "monitor-reset"))
-        elif self.optimizer is not None:  # a run of good windows may have stepped the back-off back
+            self.stats.monitor_resets += 1
+            events.append(self.reset(index, f"{decision['why']}; source weights restored", "monitor-reset"))
+        elif decision["act"] == PAUSE:
+            self.stats.monitor_actions += 1
+            self.stats.monitor_pauses += 1
+            events.append(self._event(index, "monitor-pause", f"{decision['why']}; the adapted weights are kept, "
+                                                              "the source weights predict meanwhile"))
+        if self.optimizer is not None:  # an action, or a run of good windows, changed the back-off
             self.optimizer.param_groups[0]["lr"] = self.method.lr * self.monitor.lr_scale
         return figures
 
@@ -409,7 +460,7 @@ class Engine:
         feeds = {n: p.detach().numpy() for n, p in self.bn.items() if n in names}
         feeds.update({n: v for n, v in self.bn_stats.items() if n in names})
         if BN_ALPHA in names:
-            feeds[BN_ALPHA] = np.asarray(self.method.bn_alpha(self.frames_adapted), np.float32)
+            feeds[BN_ALPHA] = np.asarray(self.method.bn_alpha(self.bn_schedule_t), np.float32)
         return feeds
 
     def _proxy_target(self, feats: dict[str, np.ndarray]) -> np.ndarray:
@@ -434,9 +485,10 @@ class Engine:
         out = dict(zip(self._predict_outputs, out))
         return out["depth"], out
 
-    def _timed_predict(self, frame: Frame, timings: dict[str, float]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    def _timed_predict(self, frame: Frame, timings: dict[str, float], source: bool = False
+                       ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         t = time.perf_counter()
-        out = self._predict(frame)
+        out = self._predict(frame, source)
         timings["predict"] += _ms(t)
         self._predict_ms = _ema(self._predict_ms, timings["predict"])
         return out
@@ -449,7 +501,7 @@ class Engine:
         """DUA: the running statistics become the mixture this frame's prediction normalised with."""
         if not (self.stream_bn and self.method.bn_track and out is not None):
             return
-        alpha = np.float32(self.method.bn_alpha(self.frames_adapted))
+        alpha = np.float32(self.method.bn_alpha(self.bn_schedule_t))
         for n, v in self.bn_stats.items():
             path, stat = n[len(BN_PREFIX):].rsplit(".", 1)
             frame = out[f"{BN_BATCH_PREFIX}{path}.{'mean' if stat == 'running_mean' else 'var'}"]
@@ -495,6 +547,7 @@ class Engine:
             self._restore_snapshot(snap)
             self.stats.rollbacks += 1
             return self._event(index, kind, f"{why}; rolled back to the last good snapshot")
+        self.stats.guard_resets += 1
         return self.reset(index, f"{why}; source weights restored", kind)
 
 

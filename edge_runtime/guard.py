@@ -32,7 +32,7 @@ class GuardConfig:
 class Event:
     frame: int
     kind: str  # "nan-step", "frame-undone", "divergence", "collapse", "reset", "sparse-skip", "budget-skip",
-    #            "budget-short", "monitor-reset", "state-load-failed"
+    #            "budget-short", "monitor-pause", "monitor-reset", "state-load-failed"
     detail: str
 
     def to_dict(self) -> dict:
@@ -54,6 +54,17 @@ class DivergenceGuard:
         self.history.clear()
         self.stable_run = 0
         self.last_good, self.last_good_tried = None, False
+
+    def snapshot(self) -> dict[str, Any]:
+        """The guard's state, for the engine's per-frame snapshot (the last good snapshot by reference)."""
+        return {"history": list(self.history), "stable_run": self.stable_run, "last_good": self.last_good,
+                "last_good_tried": self.last_good_tried}
+
+    def restore(self, snap: dict[str, Any]) -> None:
+        self.history.clear()
+        self.history.extend(snap["history"])
+        self.stable_run, self.last_good, self.last_good_tried = (snap["stable_run"], snap["last_good"],
+                                                                 snap["last_good_tried"])
 
     def check_loss(self, loss: float) -> str | None:
         """None when fine, else why it fired. A firing loss is not added to the history."""

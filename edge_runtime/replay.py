@@ -39,8 +39,8 @@ class ReplayResult:
 
 
 # what the engine's accuracy monitor reports on probe frames (FrameResult.monitor), written beside the true error
-MONITOR_KEYS = ("heldout_err_adapted_mm", "heldout_err_source_mm", "heldout_points", "heldout_p", "heldout_worse_share",
-                "monitor_action")
+MONITOR_KEYS = ("heldout_err_adapted_mm", "heldout_err_source_mm", "heldout_points", "heldout_tiles", "heldout_p",
+                "heldout_p_margin", "heldout_worse_share", "monitor_action")
 
 
 def replay(uri: str, methods: list[MethodSpec], factory: BackendFactory, *, trials: int, height: int, width: int,
@@ -121,7 +121,8 @@ def summarise(rows: list[dict[str, Any]], names: list[str], stats: dict[str, lis
         stages = sorted({k[3:] for r in mine for k in r if k.startswith("ms_") and k != "ms_total"})
         entry["stages_ms"] = {s: float(np.median([r.get(f"ms_{s}", 0.0) for r in mine])) for s in stages}
         if stats and stats.get(name):
-            keys = ("nan_steps", "frames_undone", "budget_skipped", "budget_shortened", "restores")
+            keys = ("nan_steps", "frames_undone", "budget_skipped", "budget_shortened", "restores", "rollbacks",
+                    "guard_resets")
             entry["guard"] = {k: int(sum(s.get(k, 0) for s in stats[name])) for k in keys}
         entry["safety"] = safety_counts(mine)
         faith = monitor_faithfulness(rows, name)
@@ -152,7 +153,9 @@ def safety_counts(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "undone": undone,
             "sparse_skipped": sum(r.get("skipped") == "sparse-skip" for r in rows),
             "probes": sum("heldout_points" in r for r in rows),
-            "actions": sum(ev.count("monitor-reset") for ev in events),
+            "actions": sum(ev.count("monitor-reset") + ev.count("monitor-pause") for ev in events),
+            "pauses": sum(ev.count("monitor-pause") for ev in events),
+            "resets": sum(ev.count("monitor-reset") for ev in events),
             "final_lr_scale": float(np.mean(list(last.values()))) if last else 1.0,
             "mostly_paused": frames > 0 and paused > MOSTLY_PAUSED * frames,
             "mostly_undone": frames > 0 and undone > MOSTLY_PAUSED * frames}

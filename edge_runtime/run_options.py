@@ -19,7 +19,7 @@ from typing import Any, Iterable
 from proxytta_edge.adapters.errors import KitError
 
 from .guard import GuardConfig
-from .monitor import MonitorConfig
+from .monitor import RANGES as MONITOR_RANGES, MonitorConfig
 
 MODES = ("adapt-then-predict", "low-latency")
 PRECISIONS = ("fp32", "fp16", "int8")
@@ -151,12 +151,11 @@ def _field_comments(cls: type) -> dict[str, str]:
     return {m.group(1): m.group(2).strip() for m in re.finditer(r"^\s+(\w+)\s*:[^#\n]*#\s*(.+)$", source, re.M)}
 
 
-# ranges of MonitorConfig's fields (edge_runtime/monitor.py: the held-out accuracy monitor)
+# ranges of MonitorConfig's fields, from monitor.RANGES (an exclusive upper end, e.g. holdout < 1, is checked by
+# MonitorConfig itself, which raises a KitError naming the setting)
 _MONITOR_RANGES: dict[str, dict[str, Any]] = {
-    "every": dict(min=0), "holdout": dict(min=0, max=1), "window": dict(min=1), "margin": dict(min=0),
-    "pause_frames": dict(min=0), "min_points": dict(min=1), "probation": dict(min=0), "backoff": dict(min=0, max=1),
-    "seed": dict(min=0),
-}
+    name: {k: v for k, v in (("min", lo), ("max", hi), ("min_inclusive", lo_in)) if v is not None}
+    for name, (lo, hi, lo_in, _hi_in) in MONITOR_RANGES.items()}
 
 
 def _dataclass_options(cls: type, section: str, ranges: dict[str, dict[str, Any]],

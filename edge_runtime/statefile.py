@@ -101,11 +101,11 @@ ENGINE_FORMAT = 1  # meta["engine"]["format"]; a state file without "engine" is 
 
 
 def _snapshot_tensors(prefix: str, snap: dict[str, Any]) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
-    """A guard snapshot ({weights, optimizer state, frames_adapted}) as flat tensors + metadata."""
+    """A guard snapshot ({weights, optimizer state, bn_schedule_t}) as flat tensors + metadata."""
     tensors = {f"{prefix}w.{k}": v for k, v in snap["weights"].items()}
     for i, st in (snap["optimizer"] or {}).items():
         tensors.update({f"{prefix}opt.{i}.{k}": v for k, v in st.items()})
-    return tensors, {"frames_adapted": snap["frames_adapted"], "optimizer": snap["optimizer"] is not None}
+    return tensors, {"bn_schedule_t": snap["bn_schedule_t"], "optimizer": snap["optimizer"] is not None}
 
 
 def _snapshot_from(prefix: str, tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> dict[str, Any]:
@@ -116,7 +116,7 @@ def _snapshot_from(prefix: str, tensors: dict[str, torch.Tensor], meta: dict[str
             i, key = k[len(prefix) + 4:].split(".", 1)
             opt.setdefault(int(i), {})[key] = v.clone()
     return {"weights": weights, "optimizer": opt if meta["optimizer"] else None,
-            "frames_adapted": int(meta["frames_adapted"])}
+            "bn_schedule_t": int(meta["bn_schedule_t"] if "bn_schedule_t" in meta else meta["frames_adapted"])}
 
 
 def save_engine_state(engine: Any, path: str | Path) -> None:
@@ -126,19 +126,17 @@ def save_engine_state(engine: Any, path: str | Path) -> None:
     tensors = engine.weights_state()
     guard, stats = engine.guard, engine.stats
     state: dict[str, Any] = {
-        "format": ENGINE_FORMAT, "clock": engine.clock, "frames_adapted": engine.frames_adapted,
+        "format": ENGINE_FORMAT, "clock": engine.clock, "bn_schedule_t": engine.bn_schedule_t,
         "lr": engine.method.lr, "monitor": engine.monitor.state(),
         "guard": {"history": list(guard.history), "stable_run": guard.stable_run, "last_good_tried": guard.last_good_tried},
         "budget": {"step_ms": engine._step_ms, "predict_ms": engine._predict_ms},
         "stats": {k: getattr(stats, k) for k in stats.COUNTERS},
     }
-    for name, snap in (("last_good", guard.last_good), ("pending", engine._pending and engine._pending[0])):
+    for name, snap in (("last_good", guard.last_good), ("pending", engine._pending)):
         if snap is not None:
             t, m = _snapshot_tensors(f"{name}.", snap)
             tensors.update(t)
             state[name] = m
-    if engine._pending is not None:
-        state["pending"].update(fit=engine._pending[1], frame=engine._pending[2])
     meta: dict[str, Any] = {**engine.state_identity(), "frames": stats.frames, "engine": state}
     if engine.optimizer is not None:
         opt_t, opt_meta = optimizer_tensors(engine.optimizer)
@@ -176,23 +174,24 @@ def load_engine_state(engine: Any, path: str | Path) -> str | None:
     if st is None:
         notes.append("a state file without the engine's schedule: monitor, BN schedule and counters start afresh")
         return "; ".join(notes) or None
-    engine.clock, engine.frames_adapted = int(st["clock"]), int(st["frames_adapted"])
+    # everything is read before anything is set, so a malformed entry raises with the engine's schedule untouched
+    # (Engine.load_state then starts afresh)
+    clock = int(st["clock"])
+    t = int(st["bn_schedule_t"] if "bn_schedule_t" in st else st["frames_adapted"])
+    history = [float(x) for x in st["guard"]["history"]]
+    stable_run, tried = int(st["guard"]["stable_run"]), bool(st["guard"]["last_good_tried"])
+    last_good = _snapshot_from("last_good.", tensors, st["last_good"]) if "last_good" in st else None
+    pending = _snapshot_from("pending.", tensors, st["pending"]) if "pending" in st else None
+    budget = (st["budget"]["step_ms"], st["budget"]["predict_ms"])
+    counters = {k: int(v) for k, v in st["stats"].items() if hasattr(engine.stats, k)}
     engine.monitor.load(st["monitor"])
+    engine.clock, engine.bn_schedule_t = clock, t
     if engine.optimizer is not None:
         engine.optimizer.param_groups[0]["lr"] = engine.method.lr * engine.monitor.lr_scale
-    g = engine.guard
-    g.history.clear()
-    g.history.extend(float(x) for x in st["guard"]["history"])
-    g.stable_run, g.last_good = int(st["guard"]["stable_run"]), None
-    if "last_good" in st:
-        g.last_good = _snapshot_from("last_good.", tensors, st["last_good"])
-    g.last_good_tried = bool(st["guard"]["last_good_tried"])
-    engine._pending = None
-    if "pending" in st:
-        engine._pending = (_snapshot_from("pending.", tensors, st["pending"]), float(st["pending"]["fit"]),
-                           int(st["pending"]["frame"]))
-    engine._step_ms, engine._predict_ms = st["budget"]["step_ms"], st["budget"]["predict_ms"]
-    for k, v in st["stats"].items():
-        if hasattr(engine.stats, k):
-            setattr(engine.stats, k, int(v))
+    engine.guard.restore({"history": history, "stable_run": stable_run, "last_good": last_good,
+                          "last_good_tried": tried})
+    engine._pending = pending
+    engine._step_ms, engine._predict_ms = budget
+    for k, v in counters.items():
+        setattr(engine.stats, k, v)
     return "; ".join(notes) or None

@@ -336,7 +336,7 @@ def test_a_failure_mid_frame_restores_the_frames_start(bundle, frames, name):
     eng = Engine(bundle, spec(bundle, name, lr=1e-2, inner_iter=3), monitor=MonitorConfig(every=0))
     eng.process(frames[0].rgb, frames[0].sparse, 0)
     before, adam = {k: v.clone() for k, v in eng.weights_state().items()}, _adam_state(eng)
-    clock, adapted = eng.clock, eng.frames_adapted
+    clock, adapted = eng.clock, eng.bn_schedule_t
     eng.adapt = FailingAt(eng.adapt, at=2)
     from onnxruntime.capi.onnxruntime_pybind11_state import Fail, InvalidArgument
 
@@ -345,7 +345,7 @@ def test_a_failure_mid_frame_restores_the_frames_start(bundle, frames, name):
     assert eng.adapt.calls == 2  # the first step had been applied
     assert all(torch.equal(before[k], v) for k, v in eng.weights_state().items())
     assert _same_adam(adam, _adam_state(eng)) and all(int(st["step"]) == 3 for st in adam.values())
-    assert (eng.clock, eng.frames_adapted) == (clock, adapted)
+    assert (eng.clock, eng.bn_schedule_t) == (clock, adapted)
     assert eng.process(frames[1].rgb, frames[1].sparse, 1).steps == 3  # and the next try goes through
 
 
@@ -398,8 +398,8 @@ def test_a_resumed_engine_goes_on_as_if_uninterrupted(bundle, frames, tmp_path):
     a.save_state(str(path))
     b = Engine(bundle, s, monitor=mon)
     assert b.load_state(str(path)) is None
-    assert (b.clock, b.frames_adapted, b.monitor.paused_until, b.monitor.lr_scale) == \
-        (a.clock, a.frames_adapted, a.monitor.paused_until, a.monitor.lr_scale)
+    assert (b.clock, b.bn_schedule_t, b.monitor.paused_until, b.monitor.lr_scale) == \
+        (a.clock, a.bn_schedule_t, a.monitor.paused_until, a.monitor.lr_scale)
     assert b.optimizer.param_groups[0]["lr"] == a.optimizer.param_groups[0]["lr"] == 1e-3 * a.monitor.lr_scale
     for k, f in enumerate(stream[4:]):
         ra, rb = a.process(f.rgb, f.sparse, 4 + k), b.process(f.rgb, f.sparse, k)
@@ -409,7 +409,7 @@ def test_a_resumed_engine_goes_on_as_if_uninterrupted(bundle, frames, tmp_path):
     assert a.stats.frames_adapted >= 2 and a.stats.monitor_probes == 9  # the resumed frames adapted too
     wa, wb = a.weights_state(), b.weights_state()
     assert all(torch.allclose(wa[k], wb[k], rtol=1e-5, atol=1e-7) for k in wa)
-    assert a.frames_adapted == b.frames_adapted and a.stats.to_dict()["frames"] == b.stats.to_dict()["frames"]
+    assert a.bn_schedule_t == b.bn_schedule_t and a.stats.to_dict()["frames"] == b.stats.to_dict()["frames"]
     assert {k: v for k, v in a.stats.to_dict().items() if k != "events"} == \
         {k: v for k, v in b.stats.to_dict().items() if k != "events"}
     # a state file from before the engine's schedule was stored still resumes the weights, and says what it lacks
