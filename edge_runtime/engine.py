@@ -105,6 +105,7 @@ class Engine:
         self.layer.load_state_dict({k[len("adapter."):]: torch.from_numpy(v.copy()) for k, v in state.items()
                                     if k.startswith("adapter.")})
         self.source_layer = copy.deepcopy(self.layer).requires_grad_(False)  # the monitor's source prediction
+        self._scratch_layer = copy.deepcopy(self.layer).requires_grad_(False)  # a snapshot's prediction
         self.bn_names: list[str] = list(m["variants"][variant].get("bn_params", []))
         self.bn = {n: torch.nn.Parameter(torch.from_numpy(state[n].copy())) for n in self.bn_names}
         self.layer.requires_grad_(method.updates_adapter)
@@ -393,13 +394,11 @@ class Engine:
         pending, self._pending = self._pending, None
         if pending is None:
             return False
-        current = self._full_snapshot()
-        self._restore_snapshot(pending)
-        fit_before = self._fit(self._predict(frame)[0], frame)
+        fit_before = self._fit(self._predict_with(frame, pending), frame)
         why = self.guard.check_delivered(fit_before, self._fit(out["depth"], frame))
         if not why:
-            self._restore_snapshot(current)
             return False
+        self._restore_snapshot(pending)
         self.stats.frames_undone += 1
         self.stats.frames_adapted -= 1
         events.append(self._event(index, "frame-undone", f"frame {index - 1}'s update, seen by frame {index}: {why}"))
@@ -484,6 +483,21 @@ class Engine:
                                       **self._bn_feeds("predict", source)})
         out = dict(zip(self._predict_outputs, out))
         return out["depth"], out
+
+    def _predict_with(self, frame: Frame, snap: dict[str, Any]) -> np.ndarray:
+        """The depth a snapshot's weights predict (a scratch copy of the layer: the live one keeps its autograd
+        graph)."""
+        weights = snap["weights"]
+        with torch.no_grad():
+            self._scratch_layer.load_state_dict({k[len("adapter."):]: v for k, v in weights.items()
+                                                 if k.startswith("adapter.")})
+            a = self._scratch_layer(frame.image_feature).numpy()
+        names = self._inputs["predict"]
+        feeds = {n: v.numpy() for n, v in weights.items() if n in names}
+        if BN_ALPHA in names:
+            feeds[BN_ALPHA] = np.asarray(self.method.bn_alpha(snap["bn_schedule_t"]), np.float32)
+        out = self.predict.run(None, {"adapted_feature": a, **self._feeds("predict", frame.feats), **feeds})
+        return dict(zip(self._predict_outputs, out))["depth"]
 
     def _timed_predict(self, frame: Frame, timings: dict[str, float], source: bool = False
                        ) -> tuple[np.ndarray, dict[str, np.ndarray]]:

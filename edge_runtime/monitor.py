@@ -7,8 +7,10 @@ the tiles that have at least `min_points` points): removed from the network's in
 no held-out point has a measured neighbour inside its tile for either prediction to copy.
 
 The decision is a paired test on magnitudes over tiles: per held-out tile, the mean absolute error (mm) of the
-adapted and of the source prediction; pooled over the last `window` probes, a one-sided Wilcoxon signed-rank
-test of "adapted is worse" (`wilcoxon_worse`). Two levels of evidence, two actions:
+adapted and of the source prediction; pooled over the last `window` probes, a one-sided paired test of "adapted
+is worse on the mean" (the sign-flip randomisation test of the mean difference, `mean_difference_worse`: it
+weighs magnitudes, so a minority of ruined tiles counts, and a majority of negligibly worse ones does not). Two
+levels of evidence, two actions:
 
 - adapted worse than source (p < `level` on d = e_adapted − e_source): **pause**. Adaptation stops for
   `pause_frames` frames (doubling while it keeps acting, at most `max_pause_frames`) and those frames are
@@ -97,46 +99,29 @@ def _problem(name: str, value: Any, config: MonitorConfig) -> str | None:
     return None
 
 
-def wilcoxon_worse(err_adapted: np.ndarray, err_source: np.ndarray, margin: float = 0.0) -> tuple[float, float]:
-    """(one-sided p-value of "adapted is worse", share of untied pairs where it is) for paired errors, by the
-    Wilcoxon signed-rank test on d = adapted − (1 + margin)·source: exact null distribution up to 25 pairs
-    without tied magnitudes, else the normal approximation with tie and continuity corrections."""
-    from scipy.special import ndtr  # scipy.special only: scipy.stats would add tens of MB to the runtime
+FLIPS = 4096  # random sign patterns of the randomisation test beyond EXACT_UP_TO pairs
+EXACT_UP_TO = 12  # pairs up to which every sign pattern is enumerated
 
+
+def mean_difference_worse(err_adapted: np.ndarray, err_source: np.ndarray, margin: float = 0.0
+                          ) -> tuple[float, float]:
+    """(one-sided p-value of "adapted is worse on the mean", share of untied pairs where it is) for paired errors:
+    the sign-flip randomisation test of the mean of d = adapted − (1 + margin)·source (under "no difference" each
+    d is as likely −d): every sign pattern up to EXACT_UP_TO pairs, else FLIPS seeded random ones. A mean test,
+    because the error the user sees is a mean: a few ruined tiles count by how much they are ruined."""
     d = np.asarray(err_adapted, float) - (1.0 + margin) * np.asarray(err_source, float)
     d = d[d != 0]
     n = d.size
     if n == 0:
         return 1.0, float("nan")
-    mags = np.abs(d)
-    order = np.argsort(mags, kind="stable")
-    ranks = np.empty(n)
-    ranks[order] = np.arange(1, n + 1)
-    uniq, inverse, counts = np.unique(mags, return_inverse=True, return_counts=True)
-    tied = counts.max() > 1
-    if tied:  # mid-ranks
-        sums = np.bincount(inverse, ranks)
-        ranks = (sums / counts)[inverse]
-    w = float(ranks[d > 0].sum())
-    share = float(np.mean(d > 0))
-    if n <= 25 and not tied:
-        counts_w = _signed_rank_counts(n)  # counts_w[s]: subsets of 1..n with rank sum s
-        return float(counts_w[int(round(w)):].sum() / 2.0 ** n), share
-    mean = n * (n + 1) / 4.0
-    var = n * (n + 1) * (2 * n + 1) / 24.0 - float(((counts ** 3 - counts).sum())) / 48.0
-    if var <= 0:
-        return 1.0, share
-    z = (w - mean - 0.5) / np.sqrt(var)
-    return float(ndtr(-z)), share
-
-
-def _signed_rank_counts(n: int) -> np.ndarray:
-    top = n * (n + 1) // 2
-    c = np.zeros(top + 1)
-    c[0] = 1.0
-    for k in range(1, n + 1):
-        c[k:] = c[k:] + c[:-k].copy()
-    return c
+    observed = float(d.sum())
+    if n <= EXACT_UP_TO:
+        signs = 1 - 2 * ((np.arange(2 ** n)[:, None] >> np.arange(n)[None, :]) & 1)
+        p = float(np.mean(signs @ d >= observed - 1e-9 * np.abs(d).sum()))
+    else:
+        signs = np.random.default_rng(n).choice((-1.0, 1.0), (FLIPS, n))
+        p = float((1 + np.count_nonzero(signs @ d >= observed - 1e-9 * np.abs(d).sum())) / (FLIPS + 1))
+    return p, float(np.mean(d > 0))
 
 
 class AccuracyMonitor:
@@ -213,8 +198,8 @@ class AccuracyMonitor:
         ea, es = np.concatenate([w[0] for w in window]), np.concatenate([w[1] for w in window])
         if ea.size < (1 if probation else c.min_tiles) or (not probation and len(window) < c.window):
             return out
-        p, share = wilcoxon_worse(ea, es)
-        p_margin = wilcoxon_worse(ea, es, c.margin)[0]
+        p, share = mean_difference_worse(ea, es)
+        p_margin = mean_difference_worse(ea, es, c.margin)[0]
         out.update(heldout_p=p, heldout_p_margin=p_margin, heldout_worse_share=share)
         if p >= c.level:
             self._good_window()
@@ -224,7 +209,7 @@ class AccuracyMonitor:
             over = "on a probation frame" if probation else f"over {len(window)} probes"
             out.update(act=kind, why=self._act(index, (
                 f"held-out error adapted {ea.mean():.1f} mm vs source {es.mean():.1f} mm {over}, worse on "
-                f"{share:.0%} of {ea.size} tiles (signed-rank p {p:.2g}, by more than {c.margin:.0%}: "
+                f"{share:.0%} of {ea.size} tiles (sign-flip test of the mean difference p {p:.2g}, by more than {c.margin:.0%}: "
                 f"p {p_margin:.2g}; level {c.level:g})")))
         return out
 

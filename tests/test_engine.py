@@ -384,7 +384,8 @@ def test_a_resumed_engine_goes_on_as_if_uninterrupted(bundle, frames, tmp_path):
     from proxytta_edge.edge_runtime.statefile import load_state
 
     s = spec(bundle, "proxytta", lr=1e-3, inner_iter=2, bn="stream-decoder", **DUA)
-    mon = MonitorConfig(every=1, window=1, first=0, holdout=0.5, min_points=1, pause_frames=2, probation=2)
+    mon = MonitorConfig(every=1, window=1, first=0, holdout=0.5, min_points=1, pause_frames=2, probation=2,
+                        tile_px=8, min_tiles=1)
     a = Engine(bundle, s, monitor=mon)
     with torch.no_grad():  # a harmful adapted state: the monitor acts on frame 0
         for n, p in a.bn.items():
@@ -406,7 +407,7 @@ def test_a_resumed_engine_goes_on_as_if_uninterrupted(bundle, frames, tmp_path):
         assert (ra.steps, ra.skipped, ra.monitor is None) == (rb.steps, rb.skipped, rb.monitor is None), k
         assert [e.kind for e in ra.events] == [e.kind for e in rb.events]
         np.testing.assert_allclose(ra.depth, rb.depth, rtol=1e-5, atol=1e-6)
-    assert a.stats.frames_adapted >= 2 and a.stats.monitor_probes == 9  # the resumed frames adapted too
+    assert a.stats.frames_adapted >= 2 and a.stats.monitor_probes == 9 - a.stats.paused_frames  # no probe while paused
     wa, wb = a.weights_state(), b.weights_state()
     assert all(torch.allclose(wa[k], wb[k], rtol=1e-5, atol=1e-7) for k in wa)
     assert a.bn_schedule_t == b.bn_schedule_t and a.stats.to_dict()["frames"] == b.stats.to_dict()["frames"]
@@ -427,3 +428,59 @@ def test_a_resumed_engine_goes_on_as_if_uninterrupted(bundle, frames, tmp_path):
     save_state(old, tensors, meta)
     msg = Engine(bundle, s, monitor=mon).load_state(str(old))
     assert msg and "engine state format 99" in msg
+
+
+def test_low_latency_judges_an_update_on_one_frame(bundle, frames):
+    """A no-op update (lr 1e-9) followed by a frame that every weight fits far worse (its sparse depth four times
+    farther): judged on that one frame, the pending weights and the ones before them fit it alike, so nothing is
+    undone (compared across the two frames, the farther frame undid the no-op update)."""
+    eng = Engine(bundle, spec(bundle, "lz", lr=1e-9, inner_iter=1), mode="low-latency",
+                 monitor=MonitorConfig(every=0))
+    eng.process(frames[0].rgb, frames[0].sparse, 0)
+    far = eng.process(frames[1].rgb, frames[1].sparse * 4.0, 1)
+    assert not [e for e in far.events if e.kind == "frame-undone"] and eng.stats.frames_undone == 0
+
+
+def test_a_failure_mid_frame_restores_the_pending_low_latency_update(bundle, frames):
+    """Low-latency: frame 0's last update waits for frame 1; frame 1 fails at its second step; the update is
+    still pending (to be judged by the retry), not dropped unjudged."""
+    eng = Engine(bundle, spec(bundle, "lz", lr=1e-2, inner_iter=2), mode="low-latency", monitor=MonitorConfig(every=0))
+    eng.process(frames[0].rgb, frames[0].sparse, 0)
+    pending = eng._pending
+    assert pending is not None
+    eng.adapt = FailingAt(eng.adapt, at=2)
+    from onnxruntime.capi.onnxruntime_pybind11_state import Fail, InvalidArgument
+
+    with pytest.raises((InvalidArgument, Fail)):
+        eng.process(frames[1].rgb, frames[1].sparse, 1)
+    assert eng._pending is pending
+
+
+def test_a_state_load_that_fails_half_way_leaves_a_fresh_engine(bundle, frames, tmp_path):
+    """A state file whose guard entry is malformed (the clock, the monitor and the weights before it are
+    readable): the load is refused and the engine is exactly as a fresh one, not the file's clock and monitor
+    with the source weights."""
+    from proxytta_edge.edge_runtime.statefile import load_state, save_state
+
+    s = spec(bundle, "proxytta-fast", lr=1e-2, inner_iter=1)
+    mon = MonitorConfig(every=1, window=1, first=0, holdout=0.5, min_points=1, tile_px=8, min_tiles=1,
+                        pause_frames=5)
+    a = Engine(bundle, s, monitor=mon)
+    for k, f in enumerate(frames[:3]):
+        a.process(f.rgb, f.sparse, k)
+    a.monitor.paused_until, a.monitor.lr_scale = 40, 0.25  # a monitor state a fresh engine does not have
+    path = tmp_path / "state.safetensors"
+    a.save_state(str(path))
+    tensors, meta = load_state(path)
+    meta["engine"]["guard"]["history"] = ["not a number"]
+    save_state(path, tensors, meta)
+    b, fresh = Engine(bundle, s, monitor=mon), Engine(bundle, s, monitor=mon)
+    msg = b.load_state(str(path))
+    assert msg and "source weights" in msg and b.stats.events[-1].kind == "state-load-failed"
+    assert (b.clock, b.bn_schedule_t, b.monitor.paused_until, b.monitor.lr_scale) == (0, 0, -1, 1.0)
+    assert list(b.guard.history) == [] and b._pending is None and b.stats.frames == 0
+    assert all(torch.equal(fresh._source[k], v) for k, v in b.weights_state().items())
+    f = frames[3]
+    rb, rf = b.process(f.rgb, f.sparse), fresh.process(f.rgb, f.sparse)
+    assert (rb.steps, rb.monitor is None) == (rf.steps, rf.monitor is None)
+    np.testing.assert_allclose(rb.depth, rf.depth, rtol=1e-6, atol=1e-7)
