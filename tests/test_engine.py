@@ -463,8 +463,7 @@ def test_a_state_load_that_fails_half_way_leaves_a_fresh_engine(bundle, frames, 
     from proxytta_edge.edge_runtime.statefile import load_state, save_state
 
     s = spec(bundle, "proxytta-fast", lr=1e-2, inner_iter=1)
-    mon = MonitorConfig(every=1, window=1, first=0, holdout=0.5, min_points=1, tile_px=8, min_tiles=1,
-                        pause_frames=5)
+    mon = MonitorConfig(every=1, window=1, first=0, holdout=0.5, min_points=1, pause_frames=5)
     a = Engine(bundle, s, monitor=mon)
     for k, f in enumerate(frames[:3]):
         a.process(f.rgb, f.sparse, k)
@@ -477,7 +476,8 @@ def test_a_state_load_that_fails_half_way_leaves_a_fresh_engine(bundle, frames, 
     b, fresh = Engine(bundle, s, monitor=mon), Engine(bundle, s, monitor=mon)
     msg = b.load_state(str(path))
     assert msg and "source weights" in msg and b.stats.events[-1].kind == "state-load-failed"
-    assert (b.clock, b.bn_schedule_t, b.monitor.paused_until, b.monitor.lr_scale) == (0, 0, -1, 1.0)
+    assert (b.clock, b.monitor.paused_until, b.monitor.lr_scale) == (0, -1, 1.0)
+    assert b.bn_schedule_t == 0
     assert list(b.guard.history) == [] and b._pending is None and b.stats.frames == 0
     assert all(torch.equal(fresh._source[k], v) for k, v in b.weights_state().items())
     f = frames[3]
