@@ -40,6 +40,7 @@ class Option:
     min: float | None = None
     max: float | None = None
     min_inclusive: bool = True
+    max_inclusive: bool = True
     choices: tuple[str, ...] | None = None
     cli: bool = True  # has a command-line flag
     toml: bool = True  # may appear in the config file
@@ -56,7 +57,7 @@ class Option:
         if self.min is not None:
             parts.append(f"{'≥' if self.min_inclusive else '>'} {self.min:g}")
         if self.max is not None:
-            parts.append(f"≤ {self.max:g}")
+            parts.append(f"{'≤' if self.max_inclusive else '<'} {self.max:g}")
         return " and ".join(parts)
 
     def problem(self, value: Any) -> str | None:
@@ -73,7 +74,7 @@ class Option:
             if isinstance(value, float) and not math.isfinite(value):
                 return f"must be a finite number, got {value!r}"
             low_bad = self.min is not None and (value < self.min if self.min_inclusive else value <= self.min)
-            high_bad = self.max is not None and value > self.max
+            high_bad = self.max is not None and (value > self.max if self.max_inclusive else value >= self.max)
             if low_bad or high_bad:
                 return f"must be {self.range_text()}, got {value!r}"
         return None
@@ -151,11 +152,11 @@ def _field_comments(cls: type) -> dict[str, str]:
     return {m.group(1): m.group(2).strip() for m in re.finditer(r"^\s+(\w+)\s*:[^#\n]*#\s*(.+)$", source, re.M)}
 
 
-# ranges of MonitorConfig's fields, from monitor.RANGES (an exclusive upper end, e.g. holdout < 1, is checked by
-# MonitorConfig itself, which raises a KitError naming the setting)
+# ranges of MonitorConfig's fields: monitor.RANGES, the one declaration (MonitorConfig checks them too)
 _MONITOR_RANGES: dict[str, dict[str, Any]] = {
-    name: {k: v for k, v in (("min", lo), ("max", hi), ("min_inclusive", lo_in)) if v is not None}
-    for name, (lo, hi, lo_in, _hi_in) in MONITOR_RANGES.items()}
+    name: {k: v for k, v in (("min", lo), ("max", hi), ("min_inclusive", lo_in), ("max_inclusive", hi_in))
+           if v is not None}
+    for name, (lo, hi, lo_in, hi_in) in MONITOR_RANGES.items()}
 
 
 def _dataclass_options(cls: type, section: str, ranges: dict[str, dict[str, Any]],
@@ -276,7 +277,7 @@ def render_config_example() -> str:
              ""]
     heads = {"run": "", "method": "overrides of the bundle's preset for the chosen method",
              "guard": "the divergence guard: restore the source weights when adaptation runs away",
-             "monitor": "the accuracy monitor: held-out sparse points score adapted against source weights"}
+             "monitor": "the accuracy monitor: held-out tiles score the weights adaptation carried in against the source"}
     for section in SECTIONS:
         lines.append(f"[{section}]" + (f"  # {heads[section]}" if heads[section] else ""))
         for opt in BY_SECTION[section].values():
