@@ -154,8 +154,6 @@ def safety_counts(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "sparse_skipped": sum(r.get("skipped") == "sparse-skip" for r in rows),
             "probes": sum("heldout_points" in r for r in rows),
             "actions": sum(ev.count("monitor-reset") + ev.count("monitor-pause") for ev in events),
-            "pauses": sum(ev.count("monitor-pause") for ev in events),
-            "resets": sum(ev.count("monitor-reset") for ev in events),
             "final_lr_scale": float(np.mean(list(last.values()))) if last else 1.0,
             "mostly_paused": frames > 0 and paused > MOSTLY_PAUSED * frames,
             "mostly_undone": frames > 0 and undone > MOSTLY_PAUSED * frames}
