@@ -12,6 +12,7 @@ from proxytta_edge.edge_runtime.engine import Engine
 from proxytta_edge.edge_runtime.guard import GuardConfig
 from proxytta_edge.edge_runtime.methods import methods_from_manifest
 from proxytta_edge.edge_runtime.monitor import AccuracyMonitor, MonitorConfig, mean_difference_worse
+from tests.test_engine import CountingSession, FailingAt
 
 # the tiny stream's 48×64 frames hold about 60 sparse points: 8 px tiles, one point is enough
 TINY_TILES = dict(tile_px=8, min_points=1, min_tiles=1)
@@ -95,23 +96,11 @@ def test_the_probe_scores_what_adaptation_carried_in_on_tiles_the_steps_never_sa
                                                          frames[1].sparse)  # delivered from every point
 
 
-class Counting:
-    def __init__(self, session):
-        self.session, self.calls = session, 0
-
-    def run(self, *a, **kw):
-        self.calls += 1
-        return self.session.run(*a, **kw)
-
-    def __getattr__(self, name):
-        return getattr(self.session, name)
-
-
 def test_a_probe_frame_costs_at_most_one_encode_and_one_predict_more(bundle, frames):
     """The monitor's extra passes per probe frame (adapt-then-predict): the first forward it scores is the first
     step's; the source prediction is one predict, the delivered prediction from every point one encode."""
     eng = Engine(bundle, _spec(bundle, "proxytta-fast"), monitor=MonitorConfig(every=2, first=0, **TINY_TILES))
-    eng.encode, eng.predict = Counting(eng.encode), Counting(eng.predict)
+    eng.encode, eng.predict = CountingSession(eng.encode), CountingSession(eng.predict)
     calls = []
     for k in range(4):
         before = (eng.encode.calls, eng.predict.calls)
@@ -160,7 +149,7 @@ def test_a_pause_keeps_the_adapted_weights_and_predicts_with_the_source_meanwhil
     assert eng.stats.monitor_pauses == 1 and eng.stats.monitor_resets == 0
     kept = {k: v.clone() for k, v in eng.weights_state().items()}
     assert any(not torch.equal(eng._source[k], v) for k, v in kept.items())
-    eng.encode, eng.predict = Counting(eng.encode), Counting(eng.predict)
+    eng.encode, eng.predict = CountingSession(eng.encode), CountingSession(eng.predict)
     for k in (1, 2):
         res = eng.process(f.rgb, f.sparse, k)
         assert res.skipped == "paused" and res.monitor is None and res.steps == 0  # no probe while paused
@@ -367,22 +356,6 @@ def test_the_engine_resumes_at_the_backed_off_learning_rate(bundle, frames):
     r = eng.process(f.rgb, f.sparse, 0)
     assert [e.kind for e in r.events] == ["monitor-reset"] and eng.optimizer.param_groups[0]["lr"] == 0.5e-9
     assert eng.monitor.is_probe(2) and eng.monitor.on_probation(2)  # paused at 1, probation from 2
-
-
-class FailingAt:
-    """A real onnxruntime session whose run number `at` is fed an input of the wrong shape."""
-
-    def __init__(self, session, at):
-        self.session, self.at, self.calls = session, at, 0
-
-    def run(self, names, feeds):
-        self.calls += 1
-        if self.calls == self.at:
-            feeds = {**feeds, "adapted_feature": feeds["adapted_feature"][..., :-1]}
-        return self.session.run(names, feeds)
-
-    def __getattr__(self, name):
-        return getattr(self.session, name)
 
 
 def test_a_frame_failing_after_the_monitor_acted_leaves_the_source_weights(bundle, frames):
