@@ -8,15 +8,16 @@ no held-out point has a measured neighbour inside its tile for either prediction
 
 The decision is a paired test on magnitudes over tiles: per held-out tile, the mean absolute error (mm) of the
 adapted and of the source prediction; pooled over the last `window` probes, a one-sided paired test of "adapted
-is worse on the mean" (the sign-flip randomisation test of the mean difference, `mean_difference_worse`: it
-weighs magnitudes, so a minority of ruined tiles counts, and a majority of negligibly worse ones does not). Two
-levels of evidence, two actions:
+is worse" on the log ratio of the two (the sign-flip randomisation test of the mean of log e_adapted − log
+e_source, `log_ratio_worse`: it weighs magnitudes, so a minority of ruined tiles counts and a majority of
+negligibly worse ones does not, and the log keeps far tiles from drowning near ones). Two levels of evidence, two
+actions:
 
-- adapted worse than source (p < `level` on d = e_adapted − e_source): **pause**. Adaptation stops for
+- adapted worse than source (p < `level`): **pause**. Adaptation stops for
   `pause_frames` frames (doubling while it keeps acting, at most `max_pause_frames`) and those frames are
   predicted with the source weights; the adapted weights are kept, and the first `probation` frames after the
   pause are each probed (judged alone) with them, so the adaptation carries on when the evidence turns.
-- adapted worse than (1 + `margin`) × source (p < `level` on d = e_adapted − (1 + margin)·e_source): **reset**
+- adapted worse than (1 + `margin`) × source (p < `level` on log e_adapted − log((1 + margin)·e_source)): **reset**
   to the source weights, and pause.
 
 Each action scales the learning rate the adaptation resumes with by `backoff` (not below `min_lr_scale`);
@@ -124,6 +125,16 @@ def mean_difference_worse(err_adapted: np.ndarray, err_source: np.ndarray, margi
     return p, float(np.mean(d > 0))
 
 
+def log_ratio_worse(err_adapted: np.ndarray, err_source: np.ndarray, margin: float = 0.0) -> tuple[float, float]:
+    """mean_difference_worse on log errors: d = log(e_adapted) − log((1 + margin)·e_source) per tile, so a far tile's
+    millimetres do not drown a near one's and the margin is a ratio."""
+    ea, es = np.asarray(err_adapted, float), np.asarray(err_source, float)
+    return mean_difference_worse(np.log(ea + LOG_FLOOR_MM), np.log((1.0 + margin) * (es + LOG_FLOOR_MM)))
+
+
+LOG_FLOOR_MM = 1e-3  # keeps a tile predicted exactly finite in the log
+
+
 class AccuracyMonitor:
     def __init__(self, config: MonitorConfig | None = None):
         self.config = config or MonitorConfig()
@@ -198,8 +209,8 @@ class AccuracyMonitor:
         ea, es = np.concatenate([w[0] for w in window]), np.concatenate([w[1] for w in window])
         if ea.size < (1 if probation else c.min_tiles) or (not probation and len(window) < c.window):
             return out
-        p, share = mean_difference_worse(ea, es)
-        p_margin = mean_difference_worse(ea, es, c.margin)[0]
+        p, share = log_ratio_worse(ea, es)
+        p_margin = log_ratio_worse(ea, es, c.margin)[0]
         out.update(heldout_p=p, heldout_p_margin=p_margin, heldout_worse_share=share)
         if p >= c.level:
             self._good_window()
@@ -209,7 +220,7 @@ class AccuracyMonitor:
             over = "on a probation frame" if probation else f"over {len(window)} probes"
             out.update(act=kind, why=self._act(index, (
                 f"held-out error adapted {ea.mean():.1f} mm vs source {es.mean():.1f} mm {over}, worse on "
-                f"{share:.0%} of {ea.size} tiles (sign-flip test of the mean difference p {p:.2g}, by more than {c.margin:.0%}: "
+                f"{share:.0%} of {ea.size} tiles (sign-flip test of the log ratio p {p:.2g}, by more than {c.margin:.0%}: "
                 f"p {p_margin:.2g}; level {c.level:g})")))
         return out
 

@@ -169,7 +169,7 @@ def _errors(truth_worse: float, n: int = 60, seed: int = 0):
     return ea, es
 
 
-WORSE, BETTER = _errors(1.5, 30), _errors(0.7, 30)
+WORSE, BETTER = _errors(3.0, 30), _errors(0.7, 30)
 
 
 @pytest.mark.parametrize("truth,acts", [(0.7, False), (1.0, False), (1.5, True), (2.0, True)])

@@ -29,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 from proxytta_edge.edge_runtime.bundle import load_bundle  # noqa: E402
 from proxytta_edge.edge_runtime.engine import Engine  # noqa: E402
 from proxytta_edge.edge_runtime.methods import methods_from_manifest  # noqa: E402
-from proxytta_edge.edge_runtime.monitor import MonitorConfig, mean_difference_worse  # noqa: E402
+from proxytta_edge.edge_runtime.monitor import MonitorConfig, log_ratio_worse  # noqa: E402
 from proxytta_edge.edge_runtime.replay import replay  # noqa: E402
 
 HARMFUL, TIED, TIED_FRAME = 0.02, 0.02, 0.01  # relative to none's MAE
@@ -63,7 +63,7 @@ def observe(bundle_dir: str, method: str, lr: float | None, data: str, trials: i
 def _decide(window: list[dict], level: float) -> bool:
     ea = np.concatenate([w["ea"] for w in window])
     es = np.concatenate([w["es"] for w in window])
-    return ea.size >= MonitorConfig().min_tiles and mean_difference_worse(ea, es)[0] < level
+    return ea.size >= MonitorConfig().min_tiles and log_ratio_worse(ea, es)[0] < level
 
 
 def analyse(rows: list[dict], points: list[dict], method: str, windows=(1, 2, 3), levels=(0.05, 0.01, 0.001),
@@ -124,13 +124,19 @@ def main() -> None:
     ap.add_argument("--bundle", default=str(Path(__file__).resolve().parents[1] / "bundles" / "default"))
     ap.add_argument("--methods", required=True, help="the one method to observe")
     ap.add_argument("--lr", type=float, default=None, help="default: the bundle's preset")
-    ap.add_argument("--data", required=True)
+    ap.add_argument("--data", default=None, help="the stream (required unless --from)")
     ap.add_argument("--corruption", default=None, help="NAME:SEVERITY applied to every frame (a shifted stream)")
     ap.add_argument("--frames", type=int, default=None)
     ap.add_argument("--trials", type=int, default=3)
     ap.add_argument("--out", default=None, help="also write rows, points and figures as JSON here")
+    ap.add_argument("--from", dest="saved", default=None, help="judge the observations an earlier --out saved "
+                    "(no replay)")
     a = ap.parse_args()
-    rows, points = observe(a.bundle, a.methods, a.lr, a.data, a.trials, a.corruption, a.frames)
+    if a.saved:
+        saved = json.loads(Path(a.saved).read_text())
+        rows, points = saved["rows"], saved["points"]
+    else:
+        rows, points = observe(a.bundle, a.methods, a.lr, a.data, a.trials, a.corruption, a.frames)
     res = analyse(rows, points, a.methods)
     if a.out:
         Path(a.out).write_text(json.dumps({"rows": rows, "points": points, "figures": res}))
