@@ -48,7 +48,7 @@ class MonitorConfig:
     margin: float = 0.05  # reset only when adapted is worse than (1 + margin) × source; otherwise pause
     pause_frames: int = 30  # adaptation pauses this long after acting (doubling while it keeps acting)
     max_pause_frames: int = 240  # the pause never grows beyond this
-    first: int = 9  # no probe before this frame (adaptation has barely started; short streams stay unprobed)
+    first: int = 4  # no probe before this frame (adaptation has barely started; short streams stay unprobed)
     probation: int = 4  # after a pause, this many frames are each probed and judged alone
     backoff: float = 0.5  # each action multiplies the learning rate the adaptation resumes with by this
     min_lr_scale: float = 0.125  # the learning-rate scale never goes below this
