@@ -129,12 +129,15 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=None)
     ap.add_argument("--trials", type=int, default=3)
     ap.add_argument("--out", default=None, help="also write rows, points and figures as JSON here")
-    ap.add_argument("--from", dest="saved", default=None, help="judge the observations an earlier --out saved "
-                    "(no replay)")
+    ap.add_argument("--from", dest="saved", nargs="+", default=None, help="judge the observations earlier --out "
+                    "files saved (no replay); several are pooled, each file's trials kept apart")
     a = ap.parse_args()
     if a.saved:
-        saved = json.loads(Path(a.saved).read_text())
-        rows, points = saved["rows"], saved["points"]
+        rows, points = [], []
+        for i, path in enumerate(a.saved):
+            saved = json.loads(Path(path).read_text())
+            rows += [{**r, "trial": (i, r["trial"])} for r in saved["rows"]]
+            points += [{**p, "trial": (i, p["trial"])} for p in saved["points"]]
     else:
         rows, points = observe(a.bundle, a.methods, a.lr, a.data, a.trials, a.corruption, a.frames)
     res = analyse(rows, points, a.methods)
