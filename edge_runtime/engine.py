@@ -301,11 +301,11 @@ class Engine:
         timings["encode"] = _ms(t)
         return frame
 
-    def _skip_reason(self, sparse_in: np.ndarray, clock: int, index: int, events: list[Event]) -> str | None:
+    def _skip_reason(self, sparse: np.ndarray, clock: int, index: int, events: list[Event]) -> str | None:
         """Why this frame is not adapted on (too few sparse points, the monitor paused adaptation), or None."""
         if not self.method.adapts:
             return "not adapting"
-        points, need = int(np.count_nonzero(sparse_in > 0)), self.guard.config.min_sparse_points
+        points, need = int(np.count_nonzero(sparse > 0)), self.guard.config.min_sparse_points
         if points < need:
             self.stats.sparse_skipped += 1
             events.append(self._event(index, "sparse-skip", f"{points} sparse points < {need}: predicted, not "
