@@ -89,7 +89,8 @@ def tiny_model_dir(tmp_path_factory):
 
 
 def test_bench_command_smoke(tiny_bundle, tiny_model_dir, capsys):
-    """10 frames (1 warm-up) so the monitored runtime meets its first probe frame (frame 9); no settle gap."""
+    """10 frames (1 warm-up) so the monitored runtime meets its probe frames (the first at MonitorConfig.first); no
+    settle gap."""
     assert main(["bench", "--bundle", str(tiny_bundle), "--model", str(tiny_model_dir), "--data", TINY_STREAM,
                  "--frames", "9", "--warmup", "1", "--threads", "1", "--worker-frames", "2", "--compile-backend",
                  "eager", "--settle-s", "0", "--json"]) == 0
@@ -124,7 +125,10 @@ def test_bench_command_smoke(tiny_bundle, tiny_model_dir, capsys):
     assert fast["runtime"]["stages_ms"]["monitor"] == 0.0
     mon = result["monitor"]
     assert mon is fast["monitor"] or mon == fast["monitor"]
-    assert mon["probes"] == 1 and mon["probe_stage_ms_mean"] > 0 and mon["frame_ms"]["mean"] > 0
+    from proxytta_edge.edge_runtime.monitor import AccuracyMonitor, MonitorConfig
+
+    probes = sum(AccuracyMonitor(MonitorConfig()).is_probe(k) for k in range(10))  # the warm-up frame and 9 timed
+    assert probes >= 1 and mon["probes"] == probes and mon["probe_stage_ms_mean"] > 0 and mon["frame_ms"]["mean"] > 0
     assert mon["cost_ms_per_frame"] == pytest.approx(mon["frame_ms"]["mean"] - fast["runtime"]["total_ms"]["mean"])
     assert "accuracy monitor" in text and "probe frame" in text
     assert "monitor" not in result["methods"]["none/adapt-then-predict"]  # nothing to monitor without adaptation
