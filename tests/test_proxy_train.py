@@ -74,7 +74,7 @@ def test_gradient_ratio_scales_with_w_proxy(tiny):
 
 
 def test_proxy_check_cli_prints_the_figures_and_flags_untrained_heads(tiny, tmp_path, capsys):
-    from proxytta.cli import main
+    from proxytta_edge.cli import main
 
     out, model, heads, _val, _s = tiny
     uri = "synthetic:indoor?frames=3&seed=1&size=48x64&sparse=uniform:0.02"  # three of the source frames
