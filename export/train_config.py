@@ -189,6 +189,11 @@ def _sources(val: Any, where: str, key: str, weighted: bool) -> tuple[list[str],
     return uris, (tuple(weights) if all(given) else None)
 
 
+def _one_of(value: str, choices, key: str, where: str) -> None:
+    if value not in choices:
+        raise KitError(f"{where}: {key} '{value}' is not one of {tuple(choices)}")
+
+
 def check_preset(preset: Any, where: str) -> None:
     """The values a config can get wrong, refused before the first step (not after an hour of stage 0)."""
     from .archs import network_class
@@ -196,12 +201,9 @@ def check_preset(preset: Any, where: str) -> None:
     from .train_recipe import ADAPTER_INITS
     from .train_data import SAMPLINGS
 
-    if preset.adapter_init not in ADAPTER_INITS:
-        raise KitError(f"{where}: adapter_init '{preset.adapter_init}' is not one of {ADAPTER_INITS}")
-    if preset.loss not in SUPERVISED_LOSSES:
-        raise KitError(f"{where}: loss '{preset.loss}' is not one of {SUPERVISED_LOSSES}")
-    if preset.sampling not in SAMPLINGS:
-        raise KitError(f"{where}: sampling '{preset.sampling}' is not one of {SAMPLINGS}")
+    _one_of(preset.adapter_init, ADAPTER_INITS, "adapter_init", where)
+    _one_of(preset.loss, SUPERVISED_LOSSES, "loss", where)
+    _one_of(preset.sampling, SAMPLINGS, "sampling", where)
     if not preset.train or not preset.val:
         raise KitError(f"{where}: train and val each need at least one source URI")
     if preset.batch < 1:
@@ -226,12 +228,9 @@ def check_preset(preset: Any, where: str) -> None:
 def check_run(run: RunOptions, where: str) -> None:
     from .train_data import LOADERS
 
-    if run.device not in DEVICES:
-        raise KitError(f"{where}: run.device '{run.device}' is not one of {DEVICES}")
-    if run.precision not in PRECISIONS:
-        raise KitError(f"{where}: run.precision '{run.precision}' is not one of {PRECISIONS}")
-    if run.loader not in LOADERS:
-        raise KitError(f"{where}: run.loader '{run.loader}' is not one of {LOADERS}")
+    _one_of(run.device, DEVICES, "run.device", where)
+    _one_of(run.precision, PRECISIONS, "run.precision", where)
+    _one_of(run.loader, LOADERS, "run.loader", where)
     if run.workers < 0:
         raise KitError(f"{where}: run.workers must be 0 or more")
 
