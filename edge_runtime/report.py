@@ -64,7 +64,7 @@ def _monitor_section(result: ReplayResult, path: Path) -> list[str]:
     if not watched:
         return []
     _plot_monitor(result, list(watched), path)
-    md = ["", "## Accuracy monitor (held-out sparse points) against the true error", "",
+    md = ["", "## Accuracy monitor (held-out tiles of sparse points) against the true error", "",
           "| method | probe frames | held-out MAE adapted / source mm | r(held-out gain, true gain) | sign agreement "
           "| actions (on truly better frames) |", "|---|---|---|---|---|---|"]
     for n, f in watched.items():
@@ -73,8 +73,8 @@ def _monitor_section(result: ReplayResult, path: Path) -> list[str]:
         acts = f"{f['actions']} ({f['false_alarms']})" if "actions" in f else "—"
         md.append(f"| {n} | {f['probes']} | {f['heldout_err_adapted_mm']:.1f} / {f['heldout_err_source_mm']:.1f} "
                   f"| {fig('r_gain', '.2f')} | {fig('sign_agreement', '.0%')} | {acts} |")
-    return md + ["", "Over probe frames (all trials): gain = adapted − source on the held-out points against method − "
-                     "none in true MAE on the same frame; sign agreement = the share of probes where both gains "
+    return md + ["", "Over probe frames (all trials): gain = the weights a probe frame carried in − source, on the "
+                     "held-out tiles its steps never saw, against method − none in true MAE on the same frame; sign agreement = the share of probes where both gains "
                      "have the same sign. What the monitor did to each method's frames is in the table's "
                      "adapted / paused / undone / probes/act / lr× columns.", "", "![monitor](monitor.png)"]
 
@@ -98,7 +98,7 @@ def _plot_monitor(result: ReplayResult, names: list[str], path: Path) -> None:
     ax_t.set_ylabel("mm")
     ax_t.legend(fontsize=7)
     ax_s.set_xlabel("true MAE on the frame (mm)")
-    ax_s.set_ylabel("held-out sparse-point MAE (mm)")
+    ax_s.set_ylabel("held-out tiles' sparse-point MAE (mm)")
     ax_s.legend(fontsize=7)
     for ax in (ax_t, ax_s):
         ax.grid(alpha=0.3)
