@@ -5,7 +5,8 @@ Checks (each a row: check, value, threshold, pass/fail):
   statistics are computed by explicit ops); in forward-only and fast graphs every BN normalises with constant
   running statistics;
 - parity with the torch outputs stored in parity.safetensors (the model as trained, BatchNorms not folded), at
-  the optimisation level the device runs (PARITY_OPT_LEVEL "all"), chained as on the device: encode on the stored
+  two optimisation levels (PARITY_LEVELS): "basic", the graph's own arithmetic, held to the tight tolerances, and
+  "all", the level the device runs, chained as on the device: encode on the stored
   frame (sampled outputs), proxy_target on the stored adapted null feature, adapt_step and predict on the stored
   adapted feature with the ORT features: max relative error of depth, absolute error of each loss term,
   cosine and relative L2 of dL/da and (full) of the BN affine gradients;
@@ -37,6 +38,12 @@ LOSS_ABS = 1e-4
 P_T_REL_L2 = 1e-4
 GRAD_COSINE = 0.9999
 GRAD_REL_L2 = 1e-3
+# At "all" onnxruntime rewrites convolutions into blocked layouts whose kernels depend on the CPU's instruction set
+# and round differently; where a ReLU mask flips on that noise the gradient moves a little more. Measured on the
+# shipped bundle's full variant, the same files and onnxruntime: dL/da rel L2 2.5e-4 at "basic" and "extended",
+# 1.27e-3 at "all" on an AVX-512 machine (cosine 0.99999, finite differences agreeing). A wrong graph is caught at
+# "basic"; at "all" the cosine (GRAD_COSINE) and GRAD_REL_L2_DEVICE bound what the device's kernels add.
+GRAD_REL_L2_DEVICE = 1e-2
 FD_MEDIAN_REL = 5e-2
 FD_DIRECTIONS = 6
 # The level the device runs (Bundle.session's default, "all": fusions and blocked-layout conv kernels on the
@@ -47,6 +54,7 @@ FD_DIRECTIONS = 6
 # variant), hence GRAD_REL_L2 1e-3; everything else measured below 1e-5 relative (the shipped 240×320 bundle:
 # depth 1.3e-6, encode 6.1e-7, p_t 3.7e-7, losses 4.5e-8 absolute, dL/da 2.5e-4 and BN gradients 2.4e-5 rel L2).
 PARITY_OPT_LEVEL = "all"
+PARITY_LEVELS = ("basic", PARITY_OPT_LEVEL)  # the graph's arithmetic, then the device's kernels
 FD_STEPS = (1e-4, 3e-5, 1e-5)  # steps h, set so that h·⟨g, v⟩ (the linear change of the loss) is this fraction of |L|
 
 
@@ -94,9 +102,10 @@ def cosine(got: np.ndarray, ref: np.ndarray) -> float:
     return float(g @ r / max(np.linalg.norm(g) * np.linalg.norm(r), 1e-30))
 
 
-def run(bundle: Bundle, graph: str, pool: dict[str, np.ndarray], outputs: list[str] | None = None) -> dict[str, np.ndarray]:
-    """Run a graph, feeding each input by name from `pool`."""
-    sess = bundle.session(graph, opt_level=PARITY_OPT_LEVEL)
+def run(bundle: Bundle, graph: str, pool: dict[str, np.ndarray], outputs: list[str] | None = None,
+        level: str = PARITY_OPT_LEVEL) -> dict[str, np.ndarray]:
+    """Run a graph at optimisation level `level`, feeding each input by name from `pool`."""
+    sess = bundle.session(graph, opt_level=level)
     names = outputs or [o.name for o in sess.get_outputs()]
     return dict(zip(names, sess.run(names, feeds_for(sess, pool))))
 
@@ -142,11 +151,12 @@ def structure_checks(bundle: Bundle) -> list[Check]:
 class _Worst:
     """Keeps the worst value of each figure over frames."""
 
-    def __init__(self) -> None:
+    def __init__(self, suffix: str = "") -> None:
         self.rows: dict[tuple[str, str], tuple[float, str, float, str]] = {}
+        self.suffix = suffix  # appended to every metric's name (the optimisation level of non-device rows)
 
     def add(self, graph: str, metric: str, value: float, op: str, threshold: float, note: str = "") -> None:
-        key = (graph, metric)
+        key = (graph, metric + self.suffix)
         worse = key not in self.rows or (value > self.rows[key][0] if op == "<=" else value < self.rows[key][0])
         if worse or not np.isfinite(value):
             self.rows[key] = (value, op, threshold, note)
@@ -177,30 +187,38 @@ def base_pool(bundle: Bundle, t: dict[str, np.ndarray], k: int) -> dict[str, np.
     return pool
 
 
-def variant_pool(bundle: Bundle, pool: dict[str, np.ndarray], variant: str) -> dict[str, np.ndarray]:
+def variant_pool(bundle: Bundle, pool: dict[str, np.ndarray], variant: str,
+                 level: str = PARITY_OPT_LEVEL) -> dict[str, np.ndarray]:
     """The pool with the variant's own encode outputs (each variant's encode computes the frame-invariant tensors
     of its graphs; the features are the same)."""
-    return {**pool, **run(bundle, bundle.graph("encode", variant), pool)}
+    return {**pool, **run(bundle, bundle.graph("encode", variant), pool, level=level)}
 
 
 def parity_checks(bundle: Bundle) -> list[Check]:
+    """The parity rows at every level of PARITY_LEVELS; the device's level keeps the plain row names, the others
+    say their level ("... [basic]")."""
+    return [c for level in PARITY_LEVELS for c in _parity_checks(bundle, level)]
+
+
+def _parity_checks(bundle: Bundle, level: str) -> list[Check]:
     t, n = parity_frames(bundle)
-    worst = _Worst()
+    worst = _Worst(suffix="" if level == PARITY_OPT_LEVEL else f" [{level}]")
+    grad_rel_l2 = GRAD_REL_L2_DEVICE if level == PARITY_OPT_LEVEL else GRAD_REL_L2
     for k in range(n):
         base = base_pool(bundle, t, k)
         for v in bundle.variants:
             enc = bundle.graph("encode", v)
-            pool = variant_pool(bundle, base, v)
+            pool = variant_pool(bundle, base, v, level)
             for name in ENCODE_OUTPUTS:
                 got = pool[name].reshape(-1)[t[f"index.{name}"]]
                 worst.add(enc, "max rel err", max_rel(got, t[f"f{k}.encode.{name}"]), "<=", ENCODE_MAX_REL, name)
             if f"f{k}.{v}.loss" not in t:
                 continue
             pt_file, step_file, pred_file = (bundle.graph(r, v) for r in ("proxy_target", "adapt_step", "predict"))
-            pv = {**pool, **run(bundle, pt_file, pool)}
+            pv = {**pool, **run(bundle, pt_file, pool, level=level)}
             got = pv["p_t"].reshape(-1)[t["index.p_t"]]
             worst.add(pt_file, "p_t rel L2", rel_l2(got, t[f"f{k}.{v}.p_t"]), "<=", P_T_REL_L2)
-            out = run(bundle, step_file, pv)
+            out = run(bundle, step_file, pv, level=level)
             ref = {name: t[f"f{k}.{v}.{name}"] for name in out}
             worst.add(step_file, "depth max rel err", depth_max_rel(out["depth"], ref["depth"]), "<=", DEPTH_MAX_REL)
             for term in ("loss", *LOSS_TERMS):
@@ -212,8 +230,8 @@ def parity_checks(bundle: Bundle) -> list[Check]:
                     g = np.concatenate([out[n].ravel() for n in names])
                     r = np.concatenate([ref[n].ravel() for n in names])
                     worst.add(step_file, f"{label} cosine", cosine(g, r), ">=", GRAD_COSINE)
-                    worst.add(step_file, f"{label} rel L2", rel_l2(g, r), "<=", GRAD_REL_L2)
-            depth = run(bundle, pred_file, pv, ["depth"])["depth"]
+                    worst.add(step_file, f"{label} rel L2", rel_l2(g, r), "<=", grad_rel_l2)
+            depth = run(bundle, pred_file, pv, ["depth"], level=level)["depth"]
             worst.add(pred_file, "depth max rel err", depth_max_rel(depth, ref["depth"]), "<=", DEPTH_MAX_REL)
     return worst.checks()
 

@@ -271,12 +271,17 @@ def test_parity_is_checked_against_the_unfolded_model_so_a_wrong_fold_fails(monk
     assert depth_max_rel(traced.numpy(), reference.numpy()) > DEPTH_MAX_REL
 
 
-def test_verify_runs_the_graphs_at_the_level_the_device_runs(exported):
-    from proxytta_edge.edge_runtime.verify import parity_checks
+def test_verify_runs_the_graphs_at_the_level_the_device_runs_and_at_the_graphs_own(exported):
+    """The device's level ("all") and "basic": a wrong graph fails the tight tolerances at "basic", where no
+    CPU-specific kernel rewrite moves the gradient; the device's rows keep their plain names."""
+    from proxytta_edge.edge_runtime.verify import GRAD_REL_L2, GRAD_REL_L2_DEVICE, parity_checks
 
     b = load_bundle(exported[0])
-    parity_checks(b)
-    assert {key[3] for key in b._sessions} == {"all"}  # (file, providers, threads, opt_level): Bundle.session's default
+    checks = parity_checks(b)
+    assert {key[3] for key in b._sessions} == {"basic", "all"}  # (file, providers, threads, opt_level)
+    grad = {c.metric: c.threshold for c in checks if c.metric.startswith("grad_adapted_feature rel L2")}
+    assert grad == {"grad_adapted_feature rel L2 [basic]": GRAD_REL_L2, "grad_adapted_feature rel L2": GRAD_REL_L2_DEVICE}
+    assert all(c.ok for c in checks), [c for c in checks if not c.ok]
 
 
 # -- paths in shipped files ---------------------------------------------------------------------------------------
