@@ -202,9 +202,29 @@ def stamp(proto: Any, props: dict[str, str]) -> None:
         entry.key, entry.value = key, str(value)
 
 
+BUILD_TRACE_KEYS = ("pkg.torch.onnx.stack_trace",)  # node metadata naming the build machine's files and lines
+
+
+def strip_build_traces(proto: Any) -> int:
+    """Drop the exporter's per-node stack traces (absolute paths of the machine that exported): a shipped graph
+    names nothing outside the bundle. Returns how many entries went."""
+    gone = 0
+    for node in proto.graph.node:
+        keep = [p for p in node.metadata_props if p.key not in BUILD_TRACE_KEYS]
+        gone += len(node.metadata_props) - len(keep)
+        if len(keep) != len(node.metadata_props):
+            kept = [(p.key, p.value) for p in keep]
+            del node.metadata_props[:]
+            for key, value in kept:
+                entry = node.metadata_props.add()
+                entry.key, entry.value = key, value
+    return gone
+
+
 def _save_onnx(proto: Any, path: Path) -> None:
     import onnx
 
+    strip_build_traces(proto)
     with atomic_path(path) as tmp:
         onnx.save_model(proto, str(tmp))
 

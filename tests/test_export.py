@@ -300,6 +300,29 @@ def test_shipped_files_name_data_relative_to_the_checkout():
     assert {k: v for k, v in found.items() if v} == {}
 
 
+def test_shipped_and_exported_graphs_carry_no_build_machine_paths(exported):
+    """The exporter's per-node stack traces name the exporting machine's files: neither the shipped bundles'
+    graphs nor a fresh export keep them (the other node metadata, module names and scopes, stays)."""
+    import re
+
+    import onnx
+
+    from proxytta_edge.export.bundle_writer import BUILD_TRACE_KEYS
+
+    absolute = re.compile(r"/(?:work|home|root|tmp|mnt|opt|Users)/")
+    graphs = sorted([*REPO.glob("bundles/*/*.onnx"), *Path(exported[0]).glob("*.onnx")])
+    assert len(graphs) >= 12
+    bad = {}
+    for path in graphs:
+        proto = onnx.load(str(path), load_external_data=False)
+        props = [p for node in proto.graph.node for p in node.metadata_props]
+        assert props, path  # metadata is kept, only the traces go
+        hits = [p.key for p in props if p.key in BUILD_TRACE_KEYS or absolute.search(p.value)]
+        if hits:
+            bad[str(path)] = len(hits)
+    assert bad == {}
+
+
 def test_portable_uri_names_the_shared_folder_and_the_checkout_relatively():
     from proxytta_edge.export.shipped_paths import REPO as ROOT, SHARED, portable_uri
 
