@@ -128,3 +128,24 @@ def test_retrain_heads_tool_writes_heads_that_beat_the_trivial_proxy(tiny, tmp_p
     assert summary["hidden"] == 48 and summary["proxy_val"]["gain"] > 0.2, summary["proxy_val"]
     assert not (dest / "model.safetensors").exists()  # the heads only: the backbone stays the model folder's
     assert json.loads((dest / "config.json").read_text())["proxy_hidden"] == 48
+
+
+def test_retrain_heads_tool_without_the_cache_trains_stage_b_as_train_does(tiny, tmp_path):
+    """The encoded-crops path of tools/retrain_heads.py runs train()'s own stage b (the same Stage, the same
+    batches): 2 x 40 steps at 3e-3, as the tiny fixture's stage b, learn the mapping too."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    try:
+        import retrain_heads
+    finally:
+        sys.path.pop(0)
+    out, *_ = tiny
+    dest = tmp_path / "h"
+    assert retrain_heads.main(["--model", str(out), "--preset", "tiny", "--out", str(dest), "--epochs", "2",
+                               "--steps", "40", "--lr", "3e-3", "--val", get_preset("tiny").train[0]]) == 0
+    summary = json.loads((dest / "heads_summary.json").read_text())
+    assert summary["stage_b"] == {"epochs": 2, "steps_per_epoch": 40, "lr": 3e-3}
+    assert summary["proxy_val"]["gain"] > 0.2, summary["proxy_val"]
+    assert (dest / "checkpoints" / "b.safetensors").is_file()  # resumable like train()'s stage b
